@@ -1,0 +1,1 @@
+"""Models. ``casp`` is the CasP matcher (re-implementation of the official inference path)."""

@@ -1,0 +1,241 @@
+"""CasP: Improving Semi-Dense Feature Matching Pipeline Leveraging Cascaded Correspondence Priors
+for Guidance (Chen et al., ICCV 2025) — a re-implementation of the official inference path.
+
+Loads official checkpoints unchanged (same state_dict keys and shapes; one leading ``net.`` is
+stripped) and reproduces the official float32 forward. Differences from the paper follow the
+official code (see casp-architecture.md section 12): positional encoding (additive at 1/8 + RoPE),
+sigmoid before clustering, 1/16 similarity divided by C8, partial softmax with temperature 0.1,
+border removal, homography regressed at the identity flow, only image 1 refined to sub-pixel.
+
+Deviations from the official code (results identical): sparse partial-softmax lookup instead of the
+dense L8 x L8 scatter, direct 5x5 window gathering instead of a full unfold, no FineHomo zero
+padding, the rescaled positional table cached per size, zero matches return empty tensors (the
+official code crashes), no mask / padding path. Optional, not bit-exact: fused RepVGG branches
+(``fuse_repvgg()``), SDPA attention (``use_sdpa(True)``).
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import nn
+
+from ...conf import merge
+from .coarse_matching import CoarseMatching
+from .encoder import HighLevelEncoder, LowLevelEncoder, RepVGGBlock
+from .fine_matching import FineHomo, FineMatching, FinePreprocess
+from .interaction import AggregatedAttentionBlock, HybridInteraction
+from .position_encoding import SinusoidalPositionalEncoding
+
+
+def _official_config(dim_list: list[int]) -> dict[str, Any]:
+    c2, c4, c8, d16, d32 = dim_list
+    return {
+        "train_size": 832,      # long side seen in training; PE frequencies rescaled above it
+        "test_size": None,      # if set (> train_size) rescale the PE table once, at build time
+        "topk": 8,              # 1/16 correspondence priors per token, each direction
+        "threshold": 0.2,       # coarse confidence threshold (strict >) on the 1/8 product
+        "border_removal": 2,    # 1/8 tokens this close to a border cannot match
+        "scales": [8, 2],       # coarse stride, fine-feature stride
+        "data_mode": "gray",    # one input channel
+        "data_factor": 32,      # both image sides must be multiples of this
+        "dim_list": list(dim_list),  # C2, C4, C8, D(1/16), D(1/32)
+        "low_level_encoder": {"dim_list": [c2, c4, c8], "num_blocks_list": [2, 4, 4]},
+        "high_level_encoder": {"dim_list": [c8, d16, d32], "num_blocks_list": [2, 2],
+                               "num_heads_list": [8, 8], "num_anchors_list": [4, 2]},
+        "positional_encoding": {"dim": d16, "train_size": 832, "test_size": None},
+        "coarse_module": {"dim": d16, "num_heads": 8, "num_layers": 2},
+        "coarse_matching": {"dim_list": [c8, d16], "num_heads": 8, "num_layers": 2, "topk": 8,
+                            "threshold": 0.2, "border_removal": 2},
+        "fine_preprocess": {"dim_list": [c2, c4, c8], "window_size": 5, "stride": 4, "padding": 2},
+        "fine_cls_matching": {"window_size": 8},
+        "fine_reg_matching": {"window_size": 5},
+    }
+
+
+CONFIGS = {
+    "casp_full": _official_config([64, 128, 192, 256, 256]),   # official demo checkpoints
+    "casp_lite": _official_config([64, 64, 128, 256, 256]),    # paper's lite model
+}
+
+
+def casp_config(name: str = "casp_lite", **overrides: Any) -> dict[str, Any]:
+    """Official-style config dict by name; ``threshold=`` / ``topk=`` / ``border_removal=`` are
+    propagated to the coarse-matching sub-config as the official yaml interpolation does."""
+    if name not in CONFIGS:
+        raise ValueError(f"Unknown CasP config '{name}'; choose from {sorted(CONFIGS)}")
+    conf = copy.deepcopy(CONFIGS[name])
+    for key in ("threshold", "topk", "border_removal"):
+        if key in overrides:
+            conf["coarse_matching"][key] = overrides[key]
+    return merge(conf, overrides)
+
+
+class CasP(nn.Module):
+    """The CasP matcher. ``CasP(config)`` takes an official-style config dict (see ``CONFIGS``)."""
+
+    def __init__(self, config: dict[str, Any] | None = None):
+        super().__init__()
+        conf = copy.deepcopy(config) if config is not None else casp_config("casp_full")
+        self.config = conf
+        factor = conf.get("data_factor", 32)
+        if factor % 32:
+            raise ValueError(f"data_factor must be a multiple of 32, got {factor}")
+        self.low_level_encoder = LowLevelEncoder(**conf["low_level_encoder"])
+        self.high_level_encoder = HighLevelEncoder(**conf["high_level_encoder"])
+        self.positional_encoding = SinusoidalPositionalEncoding(**conf["positional_encoding"])
+        self.coarse_module = HybridInteraction(**conf["coarse_module"])
+        self.coarse_matching = CoarseMatching(**conf["coarse_matching"])
+        self.fine_preprocess = FinePreprocess(**conf["fine_preprocess"])
+        self.fine_cls_matching = FineMatching(**conf["fine_cls_matching"])
+        self.fine_reg_matching = FineHomo(**conf["fine_reg_matching"])
+        self.max_side = 8 * self.positional_encoding.encoding.shape[0]
+
+    # ------------------------------------------------------------------ loading / options
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Strict load; one leading ``net.`` (Lightning checkpoints) is stripped from every key.
+        A ``{"state_dict": ...}`` wrapper is unwrapped."""
+        if isinstance(state_dict, dict) and "state_dict" in state_dict and not any(
+                k.endswith(".weight") for k in state_dict):
+            state_dict = state_dict["state_dict"]
+        state_dict = {(k[4:] if k.startswith("net.") else k): v for k, v in state_dict.items()}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+    def fuse_repvgg(self) -> "CasP":
+        """Fold RepVGG branches (faster on CPU, not bit-exact; changes a few matches)."""
+        for m in self.modules():
+            if isinstance(m, RepVGGBlock):
+                m.fuse()
+        return self
+
+    def use_sdpa(self, enabled: bool = True) -> "CasP":
+        """Use scaled_dot_product_attention in the 1/16 attention blocks (not bit-exact)."""
+        for m in self.modules():
+            if isinstance(m, AggregatedAttentionBlock):
+                m.use_sdpa = enabled
+        return self
+
+    @property
+    def threshold(self) -> float:
+        return self.coarse_matching.threshold
+
+    @threshold.setter
+    def threshold(self, value: float) -> None:
+        self.coarse_matching.threshold = float(value)
+
+    # ------------------------------------------------------------------ forward
+    def check_inputs(self, image0: torch.Tensor, image1: torch.Tensor) -> None:
+        for name, img in (("image0", image0), ("image1", image1)):
+            if img.ndim != 4 or img.shape[1] != 1:
+                raise ValueError(f"{name} must be (N,1,H,W) gray, got shape {tuple(img.shape)}")
+            h, w = img.shape[2:]
+            if h % 32 or w % 32:
+                raise ValueError(f"{name} sides must be multiples of 32, got {w}x{h}")
+            if max(h, w) > self.max_side:
+                raise ValueError(f"{name} is {w}x{h}; the long side must be <= {self.max_side}")
+            if min(h, w) < 64:
+                raise ValueError(f"{name} is {w}x{h}; both sides must be >= 64")
+        if image0.shape[0] != image1.shape[0]:
+            raise ValueError("image0 and image1 must have the same batch size")
+
+    def encode(self, image0: torch.Tensor, image1: torch.Tensor):
+        if image0.shape == image1.shape:
+            feats = self.low_level_encoder(torch.cat([image0, image1]))
+            return [f.chunk(2) for f in feats]
+        f0, f1 = self.low_level_encoder(image0), self.low_level_encoder(image1)
+        return list(zip(f0, f1))
+
+    def forward(self, data: dict[str, torch.Tensor]) -> dict[str, Any]:
+        """Match a batch of image pairs.
+
+        Input keys:
+            image0, image1: (N, 1, H, W) float32 gray in [0, 1], sides multiples of 32.
+            scale0, scale1 (optional): (N, 2) original/resized ratio; points are multiplied by it
+                (the official rule, ``p * scale``).
+            spv_prior0to1 / spv_prior1to0 (training only): (N, L16) int64 ground-truth priors.
+            spv_coarse_indices (training only): (3, M) int64 ground-truth 1/8 matches used by the
+                fine stage instead of the predicted ones.
+        Output keys (M = number of matches over the batch):
+            points0, points1: (M, 2) float32 (x, y) in input pixels, pixel centres at integers
+                (times scale0/scale1 if given); only points1 is sub-pixel.
+            scores: (M,) coarse confidence.
+            coarse_indices: (3, M) int64 (batch, i, j) 1/8 tokens, sorted by batch then i
+                (alias coarse_cls_indices).
+            points0_coarse / points1_coarse, points0_pixel / points1_pixel (M, 2).
+            fine_cls_heatmap (M,64,64), fine_cls_indices (3,M), fine_cls_biases0/1 (M,2),
+            fine_reg_four_point (M,2,2,2), fine_reg_biases (M,2).
+            intermediates: feat_2x/4x/8x{0,1}, selfcoc_16x/32x{0,1}, interaction_16x{0,1}
+                (NCHW), prior_topk*, rsca_*, coarse_candidates*, coarse_heatmap*.
+            training only: sim16 (N,L16_0,L16_1), feat8_0/feat8_1 (N,L8,C8), fine_cls_sim (M,64,64).
+        """
+        image0, image1 = data["image0"], data["image1"]
+        self.check_inputs(image0, image1)
+        out: dict[str, Any] = {}
+        (x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1) = self.encode(image0, image1)
+        out.update(feat_2x0=x2_0, feat_2x1=x2_1, feat_4x0=x4_0, feat_4x1=x4_1,
+                   feat_8x0=x8_0, feat_8x1=x8_1)
+
+        pe0 = self.positional_encoding(*image0.shape[2:]).to(x8_0.dtype)
+        pe1 = self.positional_encoding(*image1.shape[2:]).to(x8_1.dtype)
+        high = []
+        for x8, pe in ((x8_0, pe0), (x8_1, pe1)):
+            c8, h8, w8 = x8.shape[1:]
+            high.append(self.high_level_encoder(x8 + pe.permute(2, 0, 1)[:c8, :h8, :w8]))
+        (s16_0, s32_0), (s16_1, s32_1) = high
+        out.update(selfcoc_16x0=s16_0.permute(0, 3, 1, 2), selfcoc_32x0=s32_0.permute(0, 3, 1, 2),
+                   selfcoc_16x1=s16_1.permute(0, 3, 1, 2), selfcoc_32x1=s32_1.permute(0, 3, 1, 2))
+        rope0 = pe0[: s32_0.shape[1], : s32_0.shape[2]]
+        rope1 = pe1[: s32_1.shape[1], : s32_1.shape[2]]
+        i16_0, i16_1 = self.coarse_module(high[0], high[1], rope0, rope1)
+        out.update(interaction_16x0=i16_0, interaction_16x1=i16_1)
+
+        training = self.training
+        coarse = self.coarse_matching(
+            x8_0, x8_1, i16_0, i16_1,
+            data.get("spv_prior0to1") if training else None,
+            data.get("spv_prior1to0") if training else None)
+        out.update(coarse)
+        w8_0, w8_1 = x8_0.shape[3], x8_1.shape[3]
+        if training:
+            out["feat8_0"] = coarse["rsca_8x0"].flatten(2).transpose(1, 2)
+            out["feat8_1"] = coarse["rsca_8x1"].flatten(2).transpose(1, 2)
+            if "spv_coarse_indices" in data:
+                out["coarse_indices"] = data["spv_coarse_indices"]
+        indices = out["coarse_indices"]
+        b, i, j = indices
+        out["coarse_cls_indices"] = indices
+        pts0 = 8 * torch.stack([i % w8_0, i // w8_0], dim=-1).to(x8_0.dtype)
+        pts1 = 8 * torch.stack([j % w8_1, j // w8_1], dim=-1).to(x8_0.dtype)
+        out.update(points0_coarse=pts0, points1_coarse=pts1)
+
+        m = indices.shape[1]
+        if m == 0:
+            out.update(self._empty_fine(x8_0))
+        else:
+            w0, w1 = self.fine_preprocess([x2_0, x4_0, coarse["rsca_8x0"]],
+                                          [x2_1, x4_1, coarse["rsca_8x1"]], indices)
+            out.update(fine_window0=w0, fine_window1=w1)
+            out.update(self.fine_cls_matching(w0, w1))
+            out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
+                                              out["fine_cls_biases1"]))
+        bias0, bias1 = out["fine_cls_biases0"], out["fine_cls_biases1"]
+        out["points0_pixel"] = pts0 + bias0
+        out["points1_pixel"] = pts1 + bias1
+        out["points0_subpixel"] = out["points0_pixel"]
+        out["points1_subpixel"] = out["points1_pixel"] + 4 * out["fine_reg_biases"]
+        p0, p1 = out["points0_subpixel"], out["points1_subpixel"]
+        if "scale0" in data:
+            p0 = p0 * data["scale0"][b]
+        if "scale1" in data:
+            p1 = p1 * data["scale1"][b]
+        out["points0"], out["points1"] = p0, p1
+        return out
+
+    @staticmethod
+    def _empty_fine(ref: torch.Tensor) -> dict[str, torch.Tensor]:
+        z2 = ref.new_zeros(0, 2)
+        return {"fine_cls_sim": ref.new_zeros(0, 64, 64), "fine_cls_heatmap": ref.new_zeros(0, 64, 64),
+                "fine_cls_indices": torch.zeros(3, 0, dtype=torch.long, device=ref.device),
+                "fine_cls_biases0": z2, "fine_cls_biases1": z2.clone(),
+                "fine_reg_four_point": ref.new_zeros(0, 2, 2, 2), "fine_reg_biases": z2.clone()}

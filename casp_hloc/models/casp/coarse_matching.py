@@ -1,0 +1,223 @@
+"""Cascaded coarse matching: one-to-many priors at 1/16, region-selective cross-attention (RSCA)
+and one-to-one matching at 1/8 with the partial softmax.
+
+The partial-softmax lookup is sparse here (exactly equal products to the official dense
+L8 x L8 scatter, without its O(L8^2) memory).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .interaction import attention
+
+
+def patchify(x: torch.Tensor) -> torch.Tensor:
+    """(n, C, h8, w8) -> (n, L16, 4, C): cell k = 1/16 token k, members (dy, dx) row-major."""
+    n, c, h, w = x.shape
+    x = x.reshape(n, c, h // 2, 2, w // 2, 2).permute(0, 2, 4, 3, 5, 1)
+    return x.reshape(n, (h // 2) * (w // 2), 4, c)
+
+
+def unpatchify(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Inverse of :func:`patchify`: (n, L16, 4, C) -> (n, C, h8, w8)."""
+    n, _, _, c = x.shape
+    x = x.reshape(n, h // 2, w // 2, 2, 2, c).permute(0, 5, 1, 3, 2, 4)
+    return x.reshape(n, c, h, w)
+
+
+def cells_to_raster(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(n, L16, 4, K) per-cell rows -> (n, L8, K) in 1/8 raster order."""
+    n, _, _, k = x.shape
+    x = x.reshape(n, h // 2, w // 2, 2, 2, k).permute(0, 1, 3, 2, 4, 5)
+    return x.reshape(n, h * w, k)
+
+
+def gather_cells(cells: torch.Tensor, priors: torch.Tensor) -> torch.Tensor:
+    """cells (n, L16', 4, C), priors (n, L16, k) -> (n, L16, 4k, C) ordered (prior rank, member)."""
+    n, l, k = priors.shape
+    c = cells.shape[-1]
+    idx = priors.reshape(n, l * k, 1, 1).expand(-1, -1, 4, c)
+    return torch.gather(cells, 1, idx).reshape(n, l, 4 * k, c)
+
+
+def prior_candidates(priors: torch.Tensor, w16_other: int) -> torch.Tensor:
+    """(n, L16, k) 1/16 priors of the other image -> (n, L16, 4k) 1/8 token indices there."""
+    row, col = priors // w16_other, priors % w16_other
+    dy = torch.tensor([0, 0, 1, 1], device=priors.device)
+    dx = torch.tensor([0, 1, 0, 1], device=priors.device)
+    cand = (2 * row[..., None] + dy) * (2 * w16_other) + (2 * col[..., None] + dx)
+    return cand.flatten(-2)
+
+
+class RegionSelectiveBlock(nn.Module):
+    """Each 1/8 cell (4 tokens) attends to the 4k tokens of its prior cells; conv FFN on the map."""
+
+    def __init__(self, dim: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.q_proj = nn.Linear(dim, dim, bias=False)
+        self.k_proj = nn.Linear(dim, dim, bias=False)
+        self.v_proj = nn.Linear(dim, dim, bias=False)
+        self.out_proj = nn.Linear(dim, dim, bias=False)
+        self.norm1 = nn.LayerNorm(dim)
+        self.mlp = nn.Sequential(nn.Conv2d(2 * dim, 2 * dim, 1, bias=False), nn.ReLU(),
+                                 nn.Conv2d(2 * dim, dim, 3, 1, 1, bias=False))
+        self.norm2 = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, source: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        """x (n, L16, 4, C) cells, source (n, L16, 4k, C) gathered prior cells -> (n, L16, 4, C)."""
+        msg = attention(self.q_proj(x), self.k_proj(source), self.v_proj(source), self.num_heads)
+        m = self.norm1(self.out_proj(msg))
+        t = unpatchify(torch.cat([x, m], dim=-1), h, w)
+        t = patchify(self.mlp(t))
+        return x + self.norm2(t)
+
+
+class RegionSelectiveTransformer(nn.Module):
+    """RSCA: fuse 1/8 and 1/16 maps, then alternate region-selective blocks over both images."""
+
+    def __init__(self, dim_list: list[int], num_heads: int, num_layers: int):
+        super().__init__()
+        c8, d = dim_list
+        self.proj0 = nn.Conv2d(c8, d, 1, bias=False)
+        self.proj1 = nn.Conv2d(d, d, 1, bias=False)
+        self.fusion = nn.Sequential(
+            nn.Conv2d(d, d, 3, 1, 1, bias=False), nn.BatchNorm2d(d), nn.LeakyReLU(0.01),
+            nn.Conv2d(d, c8, 3, 1, 1, bias=False))
+        self.layers = nn.ModuleList(
+            [RegionSelectiveBlock(c8, num_heads) for _ in range(num_layers)])
+
+    def fuse(self, x8: torch.Tensor, x16: torch.Tensor) -> torch.Tensor:
+        up = F.interpolate(self.proj1(x16), scale_factor=2.0, mode="bilinear", align_corners=False)
+        return self.fusion(self.proj0(x8) + up)
+
+
+class CoarseMatching(nn.Module):
+    """1/16 top-k priors -> RSCA -> 1/8 partial softmax -> thresholded mutual nearest neighbours."""
+
+    def __init__(self, dim_list: list[int], num_heads: int, num_layers: int, topk: int,
+                 threshold: float, border_removal: int, temperature: float = 0.1):
+        super().__init__()
+        self.topk = topk
+        self.threshold = threshold
+        self.border_removal = border_removal
+        self.temperature = temperature
+        self.region_selective_module = RegionSelectiveTransformer(dim_list, num_heads, num_layers)
+        offsets = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=torch.long)
+        self.register_buffer("grid", offsets, persistent=False)  # (dy, dx) cell members
+
+    def priors(self, f0: torch.Tensor, f1: torch.Tensor, c: int, spv0=None, spv1=None):
+        """f0 (n,D,h,w), f1 (n,D,h',w') -> sim16 (n,L0,L1), priors0->1 (n,L0,k), priors1->0."""
+        sim = f0.flatten(2).transpose(1, 2) @ f1.flatten(2) / c
+        k0 = min(self.topk, sim.shape[2])
+        k1 = min(self.topk, sim.shape[1])
+        if k0 < self.topk or k1 < self.topk:
+            raise ValueError(f"Images too small for top-{self.topk} priors at 1/16: "
+                             f"{sim.shape[1]} and {sim.shape[2]} tokens")
+        v01, p01 = sim.topk(self.topk, dim=-1)
+        v10, p10 = sim.transpose(1, 2).topk(self.topk, dim=-1)
+        if spv0 is not None:
+            p01 = inject_ground_truth(p01, spv0)
+        if spv1 is not None:
+            p10 = inject_ground_truth(p10, spv1)
+        return sim, (p01, v01), (p10, v10)
+
+    def forward(self, x8_0, x8_1, x16_0, x16_1, spv_prior0to1=None, spv_prior1to0=None) -> dict:
+        """Inputs NCHW: x8_* (n,C8,h8,w8) raw encoder maps, x16_* (n,D,h16,w16) interaction maps.
+
+        Returns a dict: sim16, prior_topk0_to_1/1_to_0 (n,L16,k) and their similarity values
+        prior_topk_values*, rsca_fused_8x0/1, rsca_8x0/1
+        (n,C8,h8,w8), coarse_candidates0_to_1 (n,L8_0,4k), coarse_candidates1_to_0 (n,4k,L8_1),
+        coarse_logits0 (n,L8_0,4k), coarse_logits1 (n,4k,L8_1), coarse_heatmap0_to_1/1_to_0,
+        coarse_indices (3,M) int64 (b, i, j), scores (M,).
+        """
+        c = x8_0.shape[1]
+        (h0, w0), (h1, w1) = x8_0.shape[2:], x8_1.shape[2:]
+        sim16, (p01, v01), (p10, v10) = self.priors(x16_0, x16_1, c, spv_prior0to1,
+                                                    spv_prior1to0)
+
+        rsca = self.region_selective_module
+        if x8_0.shape == x8_1.shape and x16_0.shape == x16_1.shape:
+            fused0, fused1 = rsca.fuse(torch.cat([x8_0, x8_1]), torch.cat([x16_0, x16_1])).chunk(2)
+        else:
+            fused0, fused1 = rsca.fuse(x8_0, x16_0), rsca.fuse(x8_1, x16_1)
+        cells0, cells1 = patchify(fused0), patchify(fused1)
+        for block in rsca.layers:
+            cells0 = block(cells0, gather_cells(cells1, p01), h0, w0)
+            g0 = gather_cells(cells0, p10)
+            cells1 = block(cells1, g0, h1, w1)
+        g1 = gather_cells(cells1, p01)
+
+        # partial softmax over the 4k candidates of each cell
+        logits0 = cells_to_raster(cells0 @ g1.transpose(-1, -2) / c / self.temperature, h0, w0)
+        logits1 = cells_to_raster(cells1 @ g0.transpose(-1, -2) / c / self.temperature, h1, w1)
+        q0, q1 = logits0.softmax(-1), logits1.softmax(-1)     # (n, L8_0, 4k), (n, L8_1, 4k)
+        cand01 = cells_to_raster(prior_candidates(p01, w1 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                                 h0, w0)                      # (n, L8_0, 4k) image1 tokens
+        cand10 = cells_to_raster(prior_candidates(p10, w0 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                                 h1, w1)                      # (n, L8_1, 4k) image0 tokens
+        heat01 = q0 * lookup_reverse(q1, cand10, cand01)
+        heat10 = q1 * lookup_reverse(q0, cand01, cand10)
+
+        out = {
+            "sim16": sim16, "prior_topk0_to_1": p01, "prior_topk1_to_0": p10,
+            "prior_topk_values0_to_1": v01, "prior_topk_values1_to_0": v10,
+            "rsca_fused_8x0": fused0, "rsca_fused_8x1": fused1,
+            "rsca_8x0": unpatchify(cells0, h0, w0), "rsca_8x1": unpatchify(cells1, h1, w1),
+            "coarse_candidates0_to_1": cand01, "coarse_candidates1_to_0": cand10.transpose(1, 2),
+            "coarse_logits0": logits0, "coarse_logits1": logits1.transpose(1, 2),
+            "coarse_heatmap0_to_1": heat01, "coarse_heatmap1_to_0": heat10.transpose(1, 2),
+        }
+        with torch.no_grad():
+            indices, scores = self.extract_matches(heat01, heat10, cand01, cand10, (h0, w0), (h1, w1))
+        out.update(coarse_indices=indices, scores=scores)
+        return out
+
+    def extract_matches(self, heat01, heat10, cand01, cand10, size0, size1):
+        """Mutual nearest neighbours above threshold, away from the border -> (3, M), (M,)."""
+        score, a = heat01.max(dim=-1)                          # (n, L8_0)
+        best1 = torch.gather(cand01, 2, a[..., None])[..., 0]  # (n, L8_0) image1 token
+        b = heat10.argmax(dim=-1)                              # (n, L8_1)
+        best0 = torch.gather(cand10, 2, b[..., None])[..., 0]  # (n, L8_1) image0 token
+        r = self.border_removal
+        if r > 0:
+            best1 = best1.masked_fill(border_mask(*size0, r, best1.device), 0)
+            best0 = best0.masked_fill(border_mask(*size1, r, best0.device), 0)
+        keep = torch.gather(best0, 1, best1) == torch.arange(best1.shape[1], device=best1.device)
+        if r > 0:
+            keep[:, 0] = False
+        keep &= score > self.threshold
+        bi, ii = keep.nonzero(as_tuple=True)
+        jj = best1[bi, ii]
+        return torch.stack([bi, ii, jj]), score[bi, ii]
+
+
+def border_mask(h: int, w: int, r: int, device) -> torch.Tensor:
+    """(h*w,) True for 1/8 tokens within r of the border."""
+    mask = torch.zeros(h, w, dtype=torch.bool, device=device)
+    mask[:r], mask[-r:], mask[:, :r], mask[:, -r:] = True, True, True, True
+    return mask.flatten()
+
+
+def lookup_reverse(q_other: torch.Tensor, cand_other: torch.Tensor,
+                   cand: torch.Tensor) -> torch.Tensor:
+    """For token i with candidate j = cand[i, a], the probability q_other[j, b] with
+    cand_other[j, b] == i, or 0 if i is not a candidate of j. Shapes (n, L, K) / (n, L', K)."""
+    n, l, k = cand.shape
+    flat = cand.reshape(n, l * k, 1).expand(-1, -1, k)
+    rev_cand = torch.gather(cand_other, 1, flat).reshape(n, l, k, k)   # candidates of j
+    rev_q = torch.gather(q_other, 1, flat).reshape(n, l, k, k)
+    own = torch.arange(l, device=cand.device).reshape(1, l, 1, 1)
+    hit = rev_cand == own
+    return (rev_q * hit).sum(-1)   # at most one hit: exact
+
+
+def inject_ground_truth(priors: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Put the ground-truth prior (n, L) (-1 = none) in the last top-k slot when it is missing."""
+    present = (priors == gt[..., None]).any(-1)
+    replace = (gt >= 0) & ~present
+    priors = priors.clone()
+    priors[..., -1] = torch.where(replace, gt, priors[..., -1])
+    return priors

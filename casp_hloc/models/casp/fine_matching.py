@@ -1,0 +1,180 @@
+"""Fine stage: FPN fusion to 1/2 with 5x5 window crops, pixel-level classification on an 8x8
+grid, and one-shot 4-corner homography regression that refines image 1 to sub-pixel.
+
+Coordinates: 1/8 token (r, c) is centred on pixel (8c, 8r) with pixel centres at integers; the
+5x5 window position u (1/2-res pixel) maps to full-res 8c - 4 + 2u.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def conv_block(cin: int, cmid: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cmid, 3, 1, 1, bias=False), nn.BatchNorm2d(cmid),
+                         nn.LeakyReLU(0.01), nn.Conv2d(cmid, cout, 3, 1, 1, bias=False))
+
+
+class FinePreprocess(nn.Module):
+    """Fuse (1/8 RSCA, 1/4, 1/2) maps into a 1/2 map and crop one 5x5 window per match."""
+
+    def __init__(self, dim_list: list[int], window_size: int = 5, stride: int = 4,
+                 padding: int = 2):
+        super().__init__()
+        c2, c4, c8 = dim_list
+        self.window_size, self.stride, self.padding = window_size, stride, padding
+        self.projs = nn.ModuleList([nn.Conv2d(c2, c4, 1, bias=False), nn.Conv2d(c4, c8, 1, bias=False),
+                                    nn.Conv2d(c8, c8, 1, bias=False)])
+        self.fusions = nn.ModuleList([conv_block(c4, c4, c2), conv_block(c8, c8, c4)])
+
+    def fuse(self, x2: torch.Tensor, x4: torch.Tensor, x8: torch.Tensor) -> torch.Tensor:
+        def up(t):
+            return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)
+
+        y = self.projs[2](x8)
+        y = self.fusions[1](self.projs[1](x4) + up(y))
+        return self.fusions[0](self.projs[0](x2) + up(y))
+
+    def crop(self, fmap: torch.Tensor, batch: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
+        """Windows of the (n,C,H/2,W/2) map around 1/8 tokens -> (M, C, 5, 5). Equal to the
+        official unfold(5, stride 4, padding 2) selection, gathered directly."""
+        w8 = fmap.shape[3] // (self.stride)
+        k, p, s = self.window_size, self.padding, self.stride
+        padded = F.pad(fmap, [p, p, p, p])
+        r, c = tokens // w8, tokens % w8
+        off = torch.arange(k, device=fmap.device)
+        rows = (s * r)[:, None] + off                           # (M, 5)
+        cols = (s * c)[:, None] + off
+        win = padded[batch[:, None, None], :, rows[:, :, None], cols[:, None, :]]  # (M,5,5,C)
+        return win.permute(0, 3, 1, 2)
+
+    def forward(self, feats0: list[torch.Tensor], feats1: list[torch.Tensor],
+                indices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """feats = [x2, x4, x8_rsca] NCHW, indices (3,M) -> windows (M,C2,5,5) for both images."""
+        if feats0[0].shape == feats1[0].shape:
+            f0, f1 = self.fuse(*[torch.cat([a, b]) for a, b in zip(feats0, feats1)]).chunk(2)
+        else:
+            f0, f1 = self.fuse(*feats0), self.fuse(*feats1)
+        b, i, j = indices
+        return self.crop(f0, b, i), self.crop(f1, b, j)
+
+
+def fine_grid(window: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(window^2, 2) offsets (x, y) in {-(w-1)/2 .. (w-1)/2}, row-major (index = w*y + x)."""
+    r = torch.arange(window, device=device, dtype=dtype) - (window - 1) / 2
+    yy, xx = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([xx, yy], dim=-1).reshape(-1, 2)
+
+
+class FineMatching(nn.Module):
+    """Pixel-level classification: dual-softmax between the two windows resampled on an 8x8 grid."""
+
+    def __init__(self, window_size: int = 8):
+        super().__init__()
+        self.window_size = window_size
+        self.register_buffer("grid", fine_grid(window_size), persistent=False)
+
+    def forward(self, w0: torch.Tensor, w1: torch.Tensor) -> dict:
+        """w0, w1 (M,C,5,5) -> fine_cls_sim/heatmap (M,64,64), fine_cls_indices (3,M),
+        fine_cls_biases0/1 (M,2) offsets in full-res pixels."""
+        m, c = w0.shape[:2]
+        g = self.grid.to(w0.dtype)
+        norm = (g / 4).reshape(1, self.window_size, self.window_size, 2).expand(m, -1, -1, -1)
+        f0 = F.grid_sample(w0, norm, mode="bilinear", align_corners=True).flatten(2)
+        f1 = F.grid_sample(w1, norm, mode="bilinear", align_corners=True).flatten(2)
+        sim = f0.transpose(1, 2) @ f1 / c                         # (M, 64, 64)
+        heat = sim.softmax(dim=1) * sim.softmax(dim=2)
+        n = g.shape[0]
+        flat = heat.detach().reshape(m, -1).argmax(dim=-1)
+        i, j = flat // n, flat % n
+        return {"fine_cls_sim": sim, "fine_cls_heatmap": heat,
+                "fine_cls_indices": torch.stack([torch.arange(m, device=w0.device), i, j]),
+                "fine_cls_biases0": g[i], "fine_cls_biases1": g[j]}
+
+
+class HomographyCNN(nn.Module):
+    def __init__(self, cin: int = 20, width: int = 128):
+        super().__init__()
+        self.layer1 = nn.Sequential(nn.Conv2d(cin, width, 3, 1, 1), nn.GroupNorm(width // 8, width),
+                                    nn.ReLU(), nn.MaxPool2d(2))
+        self.layer10 = nn.Sequential(nn.Conv2d(width, width, 3, 1, 1),
+                                     nn.GroupNorm(width // 8, width), nn.ReLU(),
+                                     nn.Conv2d(width, 2, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layer10(self.layer1(x))
+
+
+class UpdateBlock(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.cnn = HomographyCNN()
+
+
+def perspective_from_corners(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """(M,4,2) -> (M,3,3) homographies with h33 = 1 (8x8 DLT solve)."""
+    x, y = src[..., 0], src[..., 1]
+    u, v = dst[..., 0], dst[..., 1]
+    one, zero = torch.ones_like(x), torch.zeros_like(x)
+    rows_u = torch.stack([x, y, one, zero, zero, zero, -x * u, -y * u], dim=-1)
+    rows_v = torch.stack([zero, zero, zero, x, y, one, -x * v, -y * v], dim=-1)
+    a = torch.stack([rows_u, rows_v], dim=2).reshape(-1, 8, 8)
+    b = torch.stack([u, v], dim=2).reshape(-1, 8, 1)
+    h = torch.linalg.solve(a, b)[..., 0]
+    return torch.cat([h, torch.ones_like(h[:, :1])], dim=-1).reshape(-1, 3, 3)
+
+
+class FineHomo(nn.Module):
+    """Regress a 4-corner homography between the 5x5 windows from a 2-level correlation pyramid
+    sampled at the identity flow; warp image 0's pixel-level point into image 1."""
+
+    def __init__(self, window_size: int = 5, radius: int = 1, levels: int = 2):
+        super().__init__()
+        self.window_size, self.radius, self.levels = window_size, radius, levels
+        self.update_block_4 = UpdateBlock()
+
+    def correlation_features(self, w0: torch.Tensor, w1: torch.Tensor) -> torch.Tensor:
+        """(M,C,W,W) pair -> (M, levels*(2r+1)^2, W, W) correlation lookups at zero flow."""
+        m, c, s, _ = w0.shape
+        corr = w0.flatten(2).transpose(1, 2) @ w1.flatten(2)          # (M, W*W, W*W) raw
+        corr = corr.reshape(m * s * s, 1, s, s)
+        r = self.radius
+        d = torch.arange(-r, r + 1, device=w0.device, dtype=w0.dtype)
+        dy, dx = torch.meshgrid(d, d, indexing="ij")
+        delta = torch.stack([dx, dy], dim=-1).reshape(1, -1, 2)        # (1, K, 2) dy outer
+        ys, xs = torch.meshgrid(torch.arange(s, device=w0.device, dtype=w0.dtype),
+                                torch.arange(s, device=w0.device, dtype=w0.dtype), indexing="ij")
+        centre = torch.stack([xs, ys], dim=-1).reshape(1, s * s, 1, 2).expand(m, -1, -1, -1)
+        centre = centre.reshape(m * s * s, 1, 2)
+        feats = []
+        level = corr
+        for lvl in range(self.levels):
+            if lvl > 0:
+                level = F.avg_pool2d(level, 2, 2)
+            size = level.shape[-1]
+            pts = centre / 2 ** lvl + delta                            # (M*W*W, K, 2)
+            norm = 2 * pts / (size - 1) - 1 if size > 1 else pts * 0
+            sampled = F.grid_sample(level, norm[:, None], mode="bilinear", align_corners=True)
+            feats.append(sampled.reshape(m, s, s, -1))
+        out = torch.cat(feats, dim=-1).permute(0, 3, 1, 2)             # (M, 18, W, W)
+        flow = torch.zeros(m, 2, s, s, device=w0.device, dtype=w0.dtype)
+        return torch.cat([out, flow], dim=1)
+
+    def forward(self, w0: torch.Tensor, w1: torch.Tensor, bias0: torch.Tensor,
+                bias1: torch.Tensor) -> dict:
+        """w0, w1 (M,C,5,5); bias0/1 (M,2) pixel-level offsets -> fine_reg_four_point (M,2,2,2),
+        fine_reg_biases (M,2) in half-resolution window units, fine_reg_homography (M,3,3)."""
+        four = self.update_block_4.cnn(self.correlation_features(w0, w1))  # (M,2,2,2)
+        e = float(self.window_size - 1)
+        corners = torch.tensor([[0.0, 0.0], [e, 0.0], [0.0, e], [e, e]],
+                               device=w0.device, dtype=four.dtype)
+        disp = four.flatten(2).transpose(1, 2)                          # (M, 4, 2) TL TR BL BR
+        homography = perspective_from_corners(corners.expand(len(four), -1, -1), corners + disp)
+        half = self.window_size // 2
+        p0 = half * 2 * (bias0 / 8 + 0.5)                               # window units
+        p1 = half * 2 * (bias1 / 8 + 0.5)
+        q = homography @ torch.cat([p0, torch.ones_like(p0[:, :1])], dim=-1)[..., None]
+        q = q[:, :2, 0] / (q[:, 2:, 0] + 1e-8)
+        return {"fine_reg_four_point": four, "fine_reg_biases": (q - p1) / 2,
+                "fine_reg_homography": homography}

@@ -1,0 +1,69 @@
+"""Image reading and network-size bookkeeping (pixel centres at integers, see utils.pixels)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
+    """Read an image (no EXIF auto-rotation, as hloc). Raises naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"Image does not exist: {path}")
+    mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+    image = cv2.imread(str(path), mode | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None:
+        raise ValueError(f"Cannot read image (corrupt or unsupported format): {path}")
+    if not grayscale:
+        image = image[:, :, ::-1].copy()  # BGR -> RGB
+    return image
+
+
+def to_gray_float(image: np.ndarray) -> np.ndarray:
+    """Any (H, W) / (H, W, 1|3|4) uint8 or float image -> (H, W) float32 gray in [0, 1]."""
+    image = np.asarray(image)
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 3:
+        if image.shape[2] == 4:
+            image = image[:, :, :3]
+        if image.shape[2] != 3:
+            raise ValueError(f"Unsupported image shape {image.shape}; expected (H,W) or (H,W,3)")
+        if image.dtype == np.uint8:
+            image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        else:
+            image = image.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    if image.ndim != 2:
+        raise ValueError(f"Unsupported image shape {image.shape}; expected (H,W) or (H,W,3)")
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / 255.0
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) / 65535.0
+    image = image.astype(np.float32)
+    if image.size and image.max() > 1.0 + 1e-3:
+        raise ValueError("Float images must be in [0, 1] (got values above 1)")
+    return image
+
+
+def network_size(width: int, height: int, resize_max: int | None, factor: int = 32,
+                 resize_force: bool = False) -> tuple[int, int]:
+    """Size (W, H) fed to the network: long side scaled to ``resize_max`` (only down unless
+    ``resize_force``), then each side floored to a multiple of ``factor`` (official rule)."""
+    k = 1.0
+    if resize_max is not None and (resize_force or max(width, height) > resize_max):
+        k = resize_max / max(width, height)
+    new_w = int(round(width * k)) // factor * factor
+    new_h = int(round(height * k)) // factor * factor
+    return new_w, new_h
+
+
+def resize_gray(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 -> resized (h, w) float32 with the interpolation appropriate for the scale."""
+    w, h = size
+    if (image.shape[1], image.shape[0]) == (w, h):
+        return image
+    shrink = w < image.shape[1] or h < image.shape[0]
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    return cv2.resize(image, (w, h), interpolation=interp)
