@@ -1,0 +1,154 @@
+"""CasPMatcher: numpy images in, hloc-convention keypoints out.
+
+Coordinates: inputs are any-size numpy images; outputs ``keypoints0/1`` are (N, 2) float32 in the
+ORIGINAL images' pixels with pixel centres at integers (hloc). Images are resized so the long side
+is at most ``resize_max`` and each side is floored to a multiple of 32 (the official CasP rule),
+and points are mapped back with ``(x + 0.5) * s - 0.5`` per axis (casp_hloc.utils.pixels).
+CasP refines only image 1 to sub-pixel; ``keypoints0`` lie on a 1-px lattice of the resized
+image 0 (and are symmetric to that lattice in original pixels).
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import logging
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from ..conf import merge, to_json
+from ..models.casp import CasP, casp_config
+from ..utils.image import network_size, resize_gray, to_gray_float
+from ..utils.pixels import resized_to_original
+from ..weights import infer_model_name, load_state_dict, resolve_weights, sha256sum
+
+logger = logging.getLogger("casp_hloc")
+
+
+class CasPMatcher:
+    default_conf: dict[str, Any] = {
+        "model": None,            # casp_lite | casp_full; None = inferred from the weights
+        "resize_max": 1024,       # long side fed to the network (None = keep size)
+        "resize_force": False,    # also upscale images smaller than resize_max
+        "threshold": 0.2,         # coarse confidence threshold (official default)
+        "topk": 8,                # 1/16 priors per token
+        "border_removal": 2,      # 1/8 tokens this close to the border cannot match
+        "batch_size": 4,          # pairs per forward when network sizes agree
+        "mixed_precision": "fp16",  # on CUDA: fp16 | bf16 | None (CPU always fp32)
+        "fuse_repvgg": False,     # fold RepVGG branches (faster, not bit-exact)
+        "sdpa": False,            # fused attention kernels (faster, not bit-exact)
+        "official_scaling": False,  # map points back with p * s (official) instead of hloc's rule
+        "seed": 0,                # only for weights="random"
+    }
+
+    def __init__(self, weights: str | None = None, resize_max: int | None | str = "default",
+                 device: str | torch.device | None = None, **conf: Any):
+        if resize_max != "default":
+            conf["resize_max"] = resize_max
+        self.conf = merge(self.default_conf, conf)
+        self.device = torch.device(device if device is not None else
+                                   ("cuda" if torch.cuda.is_available() else "cpu"))
+        if weights == "random":
+            name = self.conf["model"] or "casp_lite"
+            model = CasP(self._model_config(name))
+            gen = torch.Generator().manual_seed(int(self.conf["seed"]))
+            with torch.no_grad():
+                for p in model.parameters():
+                    if p.dim() > 1:
+                        bound = 1.0 / np.sqrt(np.prod(p.shape[1:]))
+                        p.copy_((torch.rand(p.shape, generator=gen) * 2 - 1) * bound)
+            self.weights_id = f"random:{name}:{self.conf['seed']}"
+        else:
+            path, entry = resolve_weights(weights)
+            state = load_state_dict(path)
+            name = self.conf["model"] or (entry.model if entry else infer_model_name(state))
+            model = CasP(self._model_config(name))
+            model.load_state_dict(state)
+            self.weights_id = f"{path.name}:{sha256sum(path)[:16]}"
+        self.model_name = name
+        self.model = model.eval().to(self.device)
+        if self.conf["fuse_repvgg"]:
+            self.model.fuse_repvgg()
+        if self.conf["sdpa"]:
+            self.model.use_sdpa(True)
+
+    def _model_config(self, name: str) -> dict:
+        return casp_config(name, threshold=self.conf["threshold"], topk=self.conf["topk"],
+                           border_removal=self.conf["border_removal"])
+
+    @property
+    def fingerprint(self) -> str:
+        """Identifies the weights and every setting that changes results."""
+        blob = self.weights_id + to_json({k: v for k, v in self.conf.items() if k != "batch_size"})
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+    # ------------------------------------------------------------------ preprocessing
+    def prepare(self, image: np.ndarray, name: str = "image") -> tuple[np.ndarray, np.ndarray]:
+        """numpy image -> ((h, w) float32 network input, (sx, sy) original/resized scale)."""
+        gray = to_gray_float(image)
+        h, w = gray.shape
+        nw, nh = network_size(w, h, self.conf["resize_max"], 32, self.conf["resize_force"])
+        if min(nw, nh) < 64:
+            raise ValueError(f"{name} is too small for CasP: {w}x{h} becomes {nw}x{nh} at the "
+                             "network (each side must be >= 64 after flooring to a multiple of 32)")
+        if max(nw, nh) > self.model.max_side:
+            raise ValueError(f"{name} is too large for CasP: {w}x{h} -> {nw}x{nh}; the long side "
+                             f"must be <= {self.model.max_side} (set resize_max)")
+        return resize_gray(gray, (nw, nh)), np.array([w / nw, h / nh], np.float32)
+
+    # ------------------------------------------------------------------ matching
+    def _autocast(self):
+        mp = self.conf["mixed_precision"]
+        if self.device.type != "cuda" or mp is None:
+            return contextlib.nullcontext()
+        dtype = {"fp16": torch.float16, "bf16": torch.bfloat16}[mp]
+        return torch.autocast("cuda", dtype=dtype)
+
+    @torch.inference_mode()
+    def match_prepared(self, batch: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+                       ) -> list[dict[str, np.ndarray]]:
+        """Pairs already prepared (img0, scale0, img1, scale1) with equal sizes -> results."""
+        img0 = torch.from_numpy(np.stack([b[0] for b in batch]))[:, None].to(self.device)
+        img1 = torch.from_numpy(np.stack([b[2] for b in batch]))[:, None].to(self.device)
+        with self._autocast():
+            out = self.model({"image0": img0, "image1": img1})
+        bidx = out["coarse_indices"][0].cpu().numpy()
+        p0 = out["points0_subpixel"].float().cpu().numpy()
+        p1 = out["points1_subpixel"].float().cpu().numpy()
+        sc = out["scores"].float().cpu().numpy()
+        results = []
+        for k, (_, s0, _, s1) in enumerate(batch):
+            sel = bidx == k
+            if self.conf["official_scaling"]:
+                k0, k1 = p0[sel] * s0, p1[sel] * s1
+            else:
+                k0, k1 = resized_to_original(p0[sel], s0), resized_to_original(p1[sel], s1)
+            results.append({"keypoints0": k0.astype(np.float32).reshape(-1, 2),
+                            "keypoints1": k1.astype(np.float32).reshape(-1, 2),
+                            "scores": sc[sel].astype(np.float32).reshape(-1)})
+        return results
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+        """Match two numpy images (any size, gray or colour, uint8 or float in [0,1]).
+
+        Returns keypoints0, keypoints1 (N, 2) float32 in original-image pixels (pixel centres at
+        integers) and scores (N,) float32. keypoints1 is the sub-pixel refined view.
+        """
+        return self.match_many([(image0, image1)])[0]
+
+    def match_many(self, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[dict]:
+        """Match several pairs; pairs whose network sizes agree run in one batch."""
+        prepared = [(*self.prepare(a, f"pair {i} image0"), *self.prepare(b, f"pair {i} image1"))
+                    for i, (a, b) in enumerate(pairs)]
+        results: list[dict | None] = [None] * len(prepared)
+        groups: dict[tuple, list[int]] = {}
+        for i, p in enumerate(prepared):
+            groups.setdefault((p[0].shape, p[2].shape), []).append(i)
+        bs = max(1, int(self.conf["batch_size"]))
+        for idx in groups.values():
+            for start in range(0, len(idx), bs):
+                chunk = idx[start:start + bs]
+                for i, r in zip(chunk, self.match_prepared([prepared[i] for i in chunk])):
+                    results[i] = r
+        return results  # type: ignore[return-value]

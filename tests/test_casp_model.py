@@ -1,0 +1,169 @@
+"""CasP model and matcher API on random weights (fast, no ../shared)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from casp_hloc.matchers import CasPMatcher
+from casp_hloc.models.casp import CasP, casp_config
+from casp_hloc.models.casp.coarse_matching import inject_ground_truth, patchify, unpatchify
+from casp_hloc.weights import resolve_weights
+from conftest import textured_image
+
+
+@pytest.fixture(scope="module")
+def matcher():
+    return CasPMatcher("random", resize_max=256, threshold=0.0)
+
+
+def test_output_contract_on_odd_sizes(matcher):
+    img0 = textured_image(313, 471, seed=1)
+    img1 = textured_image(471, 313, seed=2)
+    out = matcher.match(img0, img1)
+    n = len(out["scores"])
+    assert n > 0
+    assert out["keypoints0"].shape == (n, 2) and out["keypoints0"].dtype == np.float32
+    assert out["keypoints1"].shape == (n, 2) and out["keypoints1"].dtype == np.float32
+    assert out["scores"].shape == (n,) and out["scores"].dtype == np.float32
+    # inside the original images (hloc convention: [-0.5, W-0.5])
+    for kp, (h, w) in ((out["keypoints0"], img0.shape), (out["keypoints1"], img1.shape)):
+        assert (kp[:, 0] >= -0.5).all() and (kp[:, 0] <= w - 0.5).all()
+        assert (kp[:, 1] >= -0.5).all() and (kp[:, 1] <= h - 0.5).all()
+
+
+def test_keypoints0_follow_the_resize_rule(matcher):
+    """keypoints0 lie on the half-integer lattice of the resized image, mapped back with
+    (x + 0.5) * s - 0.5 per axis (resized 471x313 -> 256x160 at resize_max 256)."""
+    img0 = textured_image(313, 471, seed=3)
+    out = matcher.match(img0, textured_image(313, 471, seed=4))
+    s = np.array([471 / 256, 313 / 160])
+    resized = (out["keypoints0"] + 0.5) / s - 0.5
+    np.testing.assert_allclose(resized - np.floor(resized), 0.5, atol=1e-3)
+
+
+def test_colour_equals_gray(matcher):
+    rgb = textured_image(200, 300, seed=5, color=True)
+    import cv2
+
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    other = textured_image(200, 300, seed=6)
+    a, b = matcher.match(rgb, other), matcher.match(gray, other)
+    np.testing.assert_array_equal(a["keypoints0"], b["keypoints0"])
+    np.testing.assert_array_equal(a["scores"], b["scores"])
+    f = matcher.match(gray.astype(np.float32) / 255.0, other)  # float input in [0, 1]
+    np.testing.assert_allclose(f["scores"], a["scores"], atol=1e-6)
+
+
+def test_zero_matches_gives_empty_arrays():
+    m = CasPMatcher("random", resize_max=192, threshold=2.0)
+    out = m.match(textured_image(192, 192, seed=7), textured_image(192, 192, seed=8))
+    assert out["keypoints0"].shape == (0, 2) and out["keypoints1"].shape == (0, 2)
+    assert out["scores"].shape == (0,)
+    model = m.model
+    with torch.no_grad():
+        raw = model({"image0": torch.rand(1, 1, 128, 160), "image1": torch.rand(1, 1, 128, 160)})
+    assert raw["points0"].shape == (0, 2) and raw["coarse_indices"].shape == (3, 0)
+    assert raw["coarse_indices"].dtype == torch.int64
+
+
+def test_batch_equals_single(matcher):
+    pairs = [(textured_image(192, 256, seed=s), textured_image(192, 256, seed=s + 10))
+             for s in range(3)]
+    batched = matcher.match_many(pairs)
+    for pair, res in zip(pairs, batched):
+        single = matcher.match(*pair)
+        np.testing.assert_array_equal(single["keypoints0"], res["keypoints0"])
+        np.testing.assert_allclose(single["keypoints1"], res["keypoints1"], atol=1e-3)
+
+
+def test_strict_load_of_saved_state_dict(tmp_path):
+    model = CasPMatcher("random", seed=3).model
+    path = tmp_path / "w.pth"
+    torch.save(model.state_dict(), path)
+    other = CasP(casp_config("casp_lite"))
+    other.load_state_dict(torch.load(path))                     # strict
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, other.state_dict()[k])
+    torch.save({"state_dict": {"net." + k: v for k, v in model.state_dict().items()}}, path)
+    other2 = CasP(casp_config("casp_lite"))
+    other2.load_state_dict(torch.load(path))                    # net. prefix + wrapper
+    bad = dict(model.state_dict())
+    bad.pop("fine_reg_matching.update_block_4.cnn.layer10.3.bias")
+    with pytest.raises(RuntimeError, match="Missing key"):
+        CasP(casp_config("casp_lite")).load_state_dict(bad)
+    full = CasP(casp_config("casp_full"))
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        full.load_state_dict(model.state_dict())
+    # the matcher infers full vs lite from a path
+    m = CasPMatcher(str(path), resize_max=128)
+    assert m.model_name == "casp_lite"
+
+
+def test_invalid_sizes_raise():
+    model = CasP(casp_config("casp_lite")).eval()
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model({"image0": torch.rand(1, 1, 100, 128), "image1": torch.rand(1, 1, 128, 128)})
+    with pytest.raises(ValueError, match="long side"):
+        model({"image0": torch.rand(1, 1, 64, 2080), "image1": torch.rand(1, 1, 128, 128)})
+    m = CasPMatcher("random", resize_max=None)
+    with pytest.raises(ValueError, match="too small"):
+        m.match(np.zeros((40, 300), np.uint8), np.zeros((300, 300), np.uint8))
+    with pytest.raises(ValueError, match="too large"):
+        m.match(np.zeros((100, 2100), np.uint8), np.zeros((300, 300), np.uint8))
+
+
+def test_missing_weights_error_explains_route(monkeypatch, tmp_path):
+    monkeypatch.setenv("CASP_HLOC_WEIGHTS", str(tmp_path))
+    with pytest.raises(FileNotFoundError) as err:
+        resolve_weights("casp_outdoor")
+    msg = str(err.value)
+    assert "CASP_HLOC_WEIGHTS" in msg and "casp_outdoor.pth" in msg and "never downloads" in msg
+    with pytest.raises(ValueError, match="Unknown weights"):
+        resolve_weights("no_such_weights")
+    (tmp_path / "casp_outdoor.pth").write_bytes(b"x")
+    assert resolve_weights("casp_outdoor")[0] == tmp_path / "casp_outdoor.pth"
+
+
+def test_patchify_roundtrip_and_injection():
+    x = torch.arange(2 * 3 * 4 * 6, dtype=torch.float32).reshape(2, 3, 4, 6)
+    cells = patchify(x)
+    assert cells.shape == (2, 6, 4, 3)
+    assert torch.equal(unpatchify(cells, 4, 6), x)
+    # cell 0 members are (0,0), (0,1), (1,0), (1,1)
+    assert cells[0, 0, :, 0].tolist() == [x[0, 0, 0, 0], x[0, 0, 0, 1], x[0, 0, 1, 0], x[0, 0, 1, 1]]
+    priors = torch.tensor([[[1, 2, 3], [4, 5, 6]]])
+    gt = torch.tensor([[2, 9]])
+    injected = inject_ground_truth(priors, gt)
+    assert injected.tolist() == [[[1, 2, 3], [4, 5, 9]]]
+    assert inject_ground_truth(priors, torch.tensor([[-1, -1]])).tolist() == priors.tolist()
+
+
+def test_training_outputs_and_gradients():
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).train()
+    img = torch.rand(1, 1, 128, 128)
+    l16 = (128 // 16) ** 2
+    data = {"image0": img, "image1": img.flip(-1),
+            "spv_prior0to1": torch.zeros(1, l16, dtype=torch.long),
+            "spv_prior1to0": torch.zeros(1, l16, dtype=torch.long),
+            "spv_coarse_indices": torch.tensor([[0, 0], [100, 120], [110, 130]])}
+    out = model(data)
+    assert out["sim16"].shape == (1, l16, l16)
+    assert out["feat8_0"].shape == (1, 256, 128)
+    assert out["fine_cls_sim"].shape == (2, 64, 64)
+    assert (out["prior_topk0_to_1"] == 0).any(-1).all()  # GT prior injected everywhere
+    loss = out["sim16"].mean() + out["feat8_0"].mean() + out["points1"].sum()
+    loss.backward()
+    assert model.fine_reg_matching.update_block_4.cnn.layer10[3].weight.grad is not None
+    assert model.low_level_encoder.conv.weight.grad is not None
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_fp16_cuda_path():
+    m32 = CasPMatcher("random", resize_max=320, threshold=0.0, device="cuda", mixed_precision=None)
+    m16 = CasPMatcher("random", resize_max=320, threshold=0.0, device="cuda")
+    a, b = textured_image(240, 320, seed=1), textured_image(240, 320, seed=2)
+    r32, r16 = m32.match(a, b), m16.match(a, b)
+    assert r16["keypoints0"].dtype == np.float32
+    assert abs(len(r16["scores"]) - len(r32["scores"])) <= 0.2 * len(r32["scores"]) + 5
