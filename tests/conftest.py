@@ -38,3 +38,17 @@ def textured_image(height: int, width: int, seed: int = 0, color: bool = False) 
     img = (img - img.min()) / (img.max() - img.min()) * 255
     img = img.astype(np.uint8)
     return img if color else img[:, :, 0]
+
+
+def pytest_addoption(parser):
+    parser.addoption("--slow", action="store_true", default=False,
+                     help="also run tests marked slow (CI does when ../shared exists)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--slow"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with --slow")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)
