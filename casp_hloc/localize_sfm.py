@@ -1,0 +1,276 @@
+"""Localize query images against a triangulated SfM model (2D-3D through the matches + PnP).
+
+    python -m casp_hloc.localize_sfm --reference_sfm sfm_casp \\
+        --queries queries_with_intrinsics.txt --retrieval pairs-query.txt \\
+        --features feats.h5 --matches matches-loc.h5 --results poses.txt
+
+For each query (hloc's ``name MODEL W H params...`` list): the matches to each retrieved
+database image give query keypoint -> database keypoint -> 3D point (a query keypoint may
+link to several 3D points; all are kept once). COLMAP's LO-RANSAC P3P + refinement then
+estimates ``cam_from_world``. A pose is accepted only with at least ``min_num_inliers``
+inliers (pycolmap "succeeds" with 3). Optionally, the retrieved images are split into
+covisibility clusters and the cluster with the most inliers wins.
+
+Outputs: ``results`` (``name qw qx qy qz tx ty tz``, cam_from_world, localized queries
+only: failures are counted, logged and listed, never replaced by a fallback pose),
+``<results>_logs.pkl`` (per query: status, retrieved images, matches, PnP output) and
+``<results>_summary.json`` (conf, counts, failure reasons).
+
+Pixel convention: query keypoints are read from the h5 in the hloc convention (pixel
+centres at integers); :mod:`casp_hloc.colmap` applies COLMAP's +0.5 before PnP. Query
+intrinsics are COLMAP's (as in hloc's query lists).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import pickle
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import colmap
+from .conf import merge, parse_overrides, to_json
+from .utils import h5
+from .utils.parsers import parse_image_list, parse_retrieval
+from .utils.poses import write_poses
+
+logger = logging.getLogger("casp_hloc")
+
+confs = {
+    "default": {
+        "ransac": {"max_error": 12.0, "min_inlier_ratio": 0.1},  # px (hloc's ransac_thresh)
+        "refinement": {"refine_focal_length": False, "refine_extra_params": False},
+        "min_num_inliers": 10,            # accept a pose only with at least this many inliers
+        "covisibility_clustering": False,
+        "seed": 0,                        # RANSAC seed (None = non-deterministic)
+    },
+}
+confs["aachen"] = merge(confs["default"], {})
+confs["aachen_covis"] = merge(confs["default"], {"covisibility_clustering": True})
+confs["inloc"] = merge(confs["default"], {"ransac": {"max_error": 48.0}})
+
+STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
+            "too_few_inliers")
+
+
+def _clusters(model: colmap.SfMModel, image_ids: list[int]) -> list[list[int]]:
+    """Connected components of ``image_ids`` under 'share a 3D point', largest first."""
+    obs = {i: set(model.images[i].point3D_ids[model.images[i].point3D_ids >= 0].tolist())
+           for i in image_ids}
+    left = list(image_ids)
+    clusters = []
+    while left:
+        stack, comp = [left.pop(0)], []
+        while stack:
+            i = stack.pop()
+            comp.append(i)
+            for j in list(left):
+                if obs[i] & obs[j]:
+                    left.remove(j)
+                    stack.append(j)
+        clusters.append(sorted(comp))
+    clusters.sort(key=len, reverse=True)
+    return clusters
+
+
+def correspondences_2d3d(model: colmap.SfMModel, qname: str, db_ids: list[int], matches_file,
+                         ) -> tuple[np.ndarray, np.ndarray, int]:
+    """(query keypoint indices (N,), 3D point ids (N,), total matches) over ``db_ids``; unique
+    (keypoint, point) pairs."""
+    kp_idx, p_ids = [], []
+    num_matches = 0
+    for i in db_ids:
+        im = model.images[i]
+        try:
+            m, _ = h5.get_matches(matches_file, qname, im.name)
+        except ValueError:
+            logger.debug("No matches for (%s, %s)", qname, im.name)
+            continue
+        num_matches += len(m)
+        if not len(m):
+            continue
+        if m[:, 1].max() >= len(im.point3D_ids):
+            raise ValueError(f"Matches ({qname}, {im.name}) index database keypoints beyond the "
+                             f"{len(im.point3D_ids)} of the model: the model was not triangulated "
+                             "from the features these matches refer to")
+        pid = im.point3D_ids[m[:, 1]]
+        ok = pid >= 0
+        kp_idx.append(m[ok, 0])
+        p_ids.append(pid[ok])
+    if not kp_idx:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), num_matches
+    pairs = np.unique(np.stack([np.concatenate(kp_idx), np.concatenate(p_ids)], 1), axis=0)
+    return pairs[:, 0], pairs[:, 1], num_matches
+
+
+def _pose_from(model, qname, qcam, kpq, db_ids, fm, conf):
+    idx, pids, num_matches = correspondences_2d3d(model, qname, db_ids, fm)
+    log = {"db": [model.images[i].name for i in db_ids], "num_matches": num_matches,
+           "keypoint_idx": idx, "points3D_ids": pids, "PnP_ret": None}
+    if num_matches == 0:
+        return "no_matches", log
+    if len(idx) == 0:
+        return "no_3d_points", log
+    ret = colmap.estimate_absolute_pose(
+        kpq[idx], model.lookup_xyz(pids), qcam, max_error=conf["ransac"]["max_error"],
+        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
+        refine_focal_length=conf["refinement"]["refine_focal_length"],
+        refine_extra_params=conf["refinement"]["refine_extra_params"])
+    log["PnP_ret"] = ret
+    if ret is None:
+        return "pnp_failed", log
+    if ret["num_inliers"] < conf["min_num_inliers"]:
+        return "too_few_inliers", log
+    return "localized", log
+
+
+def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
+         matches: Path, results: Path, ransac_thresh: float | None = None,
+         covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
+         conf: dict | None = None, min_num_inliers: int | None = None,
+         overwrite: bool = False) -> Path:
+    """Localize every query of ``queries`` (a query list with intrinsics, or a list of
+    ``(name, camera dict)``) and write the poses file ``results``; returns ``results``.
+    The positional order is hloc's.
+
+    ``conf`` overrides ``confs["default"]``; ``ransac_thresh`` (px),
+    ``covisibility_clustering`` and ``min_num_inliers`` override the conf when given.
+    Queries that fail are absent from ``results`` and listed in the summary/logs."""
+    conf = merge(confs["default"], conf or {})
+    if ransac_thresh is not None:
+        conf["ransac"]["max_error"] = float(ransac_thresh)
+    if covisibility_clustering is not None:
+        conf["covisibility_clustering"] = bool(covisibility_clustering)
+    if min_num_inliers is not None:
+        conf["min_num_inliers"] = int(min_num_inliers)
+    results = Path(results)
+    summary_path = Path(f"{results}_summary.json")
+    logs_path = Path(f"{results}_logs.pkl")
+    for p, what in ((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
+                    (features, "features file"), (matches, "matches file")):
+        if not Path(p).exists():
+            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    if summary_path.exists() and results.exists() and not overwrite:
+        old = json.loads(summary_path.read_text())
+        if old.get("conf") != json.loads(to_json(conf)):
+            raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
+                             "overwrite=True / --overwrite to replace it")
+    logger.info("Localization conf: %s", to_json(conf))
+    t0 = time.perf_counter()
+    query_list = parse_image_list(queries) if isinstance(queries, (str, Path)) else list(queries)
+    if not query_list:
+        raise ValueError("No queries to localize")
+    ret_dict = parse_retrieval(retrieval)
+    model = colmap.read_model(reference_sfm)
+    name_to_id = model.name_to_id()
+    logger.info("Localizing %d queries against %s (%d images, %d points).", len(query_list),
+                reference_sfm, len(model.images), len(model.point3D_ids))
+
+    poses, logs = {}, {}
+    status_count: Counter = Counter()
+    missing_db: set = set()
+    with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
+        for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
+            retrieved = ret_dict.get(qname, [])
+            db_ids = []
+            for n in retrieved:
+                if n in name_to_id:
+                    db_ids.append(name_to_id[n])
+                else:
+                    missing_db.add(n)
+            log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
+                         "covisibility_clustering": conf["covisibility_clustering"]}
+            if not db_ids:
+                status = "no_retrieval"
+            elif not (qname in ff and h5.KEYPOINTS in ff[qname]):
+                status = "no_matches"
+                log["error"] = f"query has no keypoints in {features}"
+            else:
+                kpq = h5.read_keypoints(ff, qname)
+                log["keypoints_query"] = kpq
+                if conf["covisibility_clustering"]:
+                    best = None
+                    log["clusters"] = []
+                    for cluster in _clusters(model, db_ids):
+                        st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
+                        log["clusters"].append({"status": st, **lg})
+                        ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
+                        if best is None or ninl > best[2]:
+                            best = (st, lg, ninl)
+                    status, lg, _ = best
+                    log["best_cluster"] = lg["db"]
+                    log.update({k: v for k, v in lg.items() if k != "db"})
+                else:
+                    status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
+                    log.update(lg)
+            log["status"] = status
+            status_count[status] += 1
+            if status == "localized":
+                poses[qname] = (log["PnP_ret"]["qvec"], log["PnP_ret"]["t"])
+            logs[qname] = log
+    if missing_db:
+        logger.warning("%d retrieved image(s) are not in the model, e.g. %s", len(missing_db),
+                       sorted(missing_db)[:3])
+    n_loc = status_count["localized"]
+    failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
+    logger.info("Localized %d / %d queries (%.1f%%); failures: %s", n_loc, len(query_list),
+                100.0 * n_loc / len(query_list),
+                {k: v for k, v in status_count.items() if k != "localized"} or "none")
+    write_poses(results, poses, prepend_camera_name=prepend_camera_name)
+    tmp = logs_path.with_name(logs_path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump({"features": str(features), "matches": str(matches),
+                     "retrieval": str(retrieval), "conf": conf, "loc": logs}, f)
+    os.replace(tmp, logs_path)
+    summary = {"conf": json.loads(to_json(conf)), "num_queries": len(query_list),
+               "num_localized": n_loc, "status_counts": {s: status_count[s] for s in STATUSES},
+               "failed": failed, "time_s": time.perf_counter() - t0,
+               "inputs": {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
+                          "features": str(features), "matches": str(matches)}}
+    tmp = summary_path.with_name(summary_path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, summary_path)
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.localize_sfm",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--reference_sfm", type=Path, required=True, help="triangulated model")
+    parser.add_argument("--queries", type=Path, required=True,
+                        help="query list with intrinsics: name MODEL W H params...")
+    parser.add_argument("--retrieval", type=Path, required=True, help="query -> db pairs file")
+    parser.add_argument("--features", type=Path, required=True, help="features h5 (query + db)")
+    parser.add_argument("--matches", type=Path, required=True, help="query-db matches h5")
+    parser.add_argument("--results", type=Path, required=True, help="poses file to write")
+    parser.add_argument("--conf", default="default", choices=list(confs),
+                        help="preset, default: %(default)s")
+    parser.add_argument("--ransac_thresh", type=float, default=None,
+                        help="RANSAC max error in px (overrides the conf)")
+    parser.add_argument("--covisibility_clustering", action="store_true", default=None,
+                        help="localize per covisibility cluster (overrides the conf)")
+    parser.add_argument("--min_num_inliers", type=int, default=None,
+                        help="minimum PnP inliers for a pose (overrides the conf)")
+    parser.add_argument("--prepend_camera_name", action="store_true")
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+    return parser
+
+
+def cli(argv=None) -> Path:
+    args = vars(build_parser().parse_args(argv))
+    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
+    out = main(conf=conf, **args)
+    s = json.loads(Path(f"{out}_summary.json").read_text())
+    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
+    return out
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,61 @@
+"""Pairs of covisible images from a COLMAP model (top-k by number of shared 3D points).
+
+    python -m casp_hloc.pairs_from_covisibility --model sfm_sift --output pairs-db-covis20.txt \\
+        --num_matched 20
+
+For every image with 3D points, the ``num_matched`` images sharing the most 3D points with
+it (ties broken by name) are written as ``image other`` lines; both orientations of a pair
+may appear (consumers deduplicate). Images without covisible images are skipped (counted).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+from tqdm import tqdm
+
+from . import colmap
+
+logger = logging.getLogger("casp_hloc")
+
+
+def main(model: Path, output: Path, num_matched: int) -> Path:
+    """Write the top-``num_matched`` covisible images of every image of ``model``."""
+    if num_matched < 1:
+        raise ValueError(f"num_matched must be >= 1, got {num_matched}")
+    logger.info("Reading the COLMAP model %s...", model)
+    rec = colmap.read_model(model)
+    covis = colmap.covisibility(rec)
+    lines, lonely = [], 0
+    for iid in tqdm(sorted(rec.images, key=lambda i: rec.images[i].name), desc="Covisibility"):
+        counts = covis.get(iid, {})
+        if not counts:
+            lonely += 1
+            continue
+        ranked = sorted(counts.items(), key=lambda kv: (-kv[1], rec.images[kv[0]].name))
+        name = rec.images[iid].name
+        lines += [f"{name} {rec.images[j].name}\n" for j, _ in ranked[:num_matched]]
+    if lonely:
+        logger.warning("%d image(s) share no 3D point with any other image", lonely)
+    logger.info("Found %d pairs.", len(lines))
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(output.name + ".tmp")
+    tmp.write_text("".join(lines))
+    os.replace(tmp, output)
+    return output
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.pairs_from_covisibility",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--model", type=Path, required=True, help="COLMAP model directory")
+    parser.add_argument("--output", type=Path, required=True, help="pairs file to write")
+    parser.add_argument("--num_matched", type=int, required=True, help="pairs per image")
+    return parser
+
+
+if __name__ == "__main__":
+    main(**vars(build_parser().parse_args()))

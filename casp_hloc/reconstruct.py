@@ -1,0 +1,356 @@
+"""One command from a folder of images to a COLMAP model with CasP matches.
+
+    python -m casp_hloc.reconstruct --images DIR --outputs DIR [--pairs FILE] [--conf casp_sfm]
+        [--camera_mode auto|single|per_folder|per_image] [--features F.h5 --matches M.h5]
+
+Steps (each resumable, every output written atomically):
+
+1. **Pairs** (``outputs/pairs-sfm.txt``) unless ``--pairs`` is given. Strategy
+   (:func:`pairs_for_images`): with at most ``pairs.exhaustive_max_images`` images, all
+   pairs. Beyond that, a retrieval-free *sequential + logarithmic* scheme in name order:
+   each image is paired with its next ``pairs.window`` images and with the images
+   2^k positions ahead (2^k > window), so about ``n * (window + log2 n)`` pairs instead
+   of ``n^2 / 2``. It suits captures whose file names follow the capture order (videos,
+   walks, turntables); for unordered internet collections give retrieval pairs via
+   ``--pairs``.
+2. **Matching** with ``casp_hloc.match_pairs`` (preset ``conf["matcher"]``) into
+   ``outputs/`` — skipped when ``--features`` and ``--matches`` are given (e.g. ground
+   truth, or files made elsewhere; pairs absent from them are skipped with a warning).
+3. **Database** ``outputs/sfm/database.db``: COLMAP's image reader (``camera_mode``,
+   ``camera_model``, ``camera_params``), keypoints (hloc convention; the +0.5 COLMAP shift
+   is applied inside :mod:`casp_hloc.colmap`), matches, COLMAP RANSAC verification.
+4. **Incremental mapping**; every model goes to ``outputs/sfm/models/<k>``; the largest
+   (most registered images) is copied into ``outputs/sfm``; the others are reported.
+5. **Summary**: registered images, 3D points, mean track length, mean reprojection
+   error, unregistered images, timings, conf -> ``outputs/sfm/summary.json`` (also
+   logged) and a top-down picture of cameras and points ``outputs/sfm/reconstruction.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import colmap
+from .conf import merge, parse_overrides, to_json
+from .pairs_from_exhaustive import list_images
+from .triangulation import import_features_and_matches, move_model, write_pairs
+from .utils.parsers import parse_image_list, parse_pairs
+
+logger = logging.getLogger("casp_hloc")
+
+confs = {
+    "casp_sfm": {
+        "matcher": "casp_sfm",  # preset name of casp_hloc.match_pairs, or a full match_pairs conf
+        "pairs": {"exhaustive_max_images": 50, "window": 10},
+        "min_match_score": None,
+        "verification": {"max_error": 4.0, "max_num_trials": 20000, "min_inlier_ratio": 0.1,
+                         "min_num_inliers": 15},
+        "skip_geometric_verification": False,
+        # COLMAP IncrementalPipelineOptions (COLMAP's defaults; any key can be overridden).
+        # min_model_size stays 10 even for small sets: a lone smaller model is still kept,
+        # while a lower value makes COLMAP settle for a small first model (measured on
+        # sacre_coeur with OpenCV SIFT: 3/10 images with 3, 10/10 with 10).
+        "mapper": {
+            "min_model_size": 10, "min_num_matches": 15, "multiple_models": True,
+            "ba_refine_focal_length": True, "ba_refine_principal_point": False,
+            "ba_refine_extra_params": True,
+            "mapper": {"init_min_num_inliers": 100, "init_min_tri_angle": 16.0,
+                       "abs_pose_min_num_inliers": 30, "abs_pose_max_error": 12.0,
+                       "filter_max_reproj_error": 4.0, "filter_min_tri_angle": 1.5},
+        },
+        "num_threads": -1,
+        "seed": 0,
+    },
+}
+# known intrinsics (e.g. calibrated cameras): keep them fixed during bundle adjustment
+confs["casp_sfm_fixed_intrinsics"] = merge(confs["casp_sfm"], {"mapper": {
+    "ba_refine_focal_length": False, "ba_refine_extra_params": False}})
+
+
+class ReconstructionError(RuntimeError):
+    """No model could be built (the reason is in the message and in summary.json)."""
+
+
+def pairs_for_images(names: list[str], exhaustive_max_images: int = 50, window: int = 10
+                     ) -> list[tuple[str, str]]:
+    """Exhaustive pairs for small sets, sequential window + logarithmic links otherwise
+    (see the module docstring). Names keep their given order."""
+    n = len(names)
+    if n <= exhaustive_max_images:
+        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
+    if window < 1:
+        raise ValueError(f"pairs.window must be >= 1, got {window}")
+    offsets = list(range(1, window + 1))
+    k = 1
+    while 2 ** k < n:
+        if 2 ** k > window:
+            offsets.append(2 ** k)
+        k += 1
+    return [(names[i], names[i + d]) for i in range(n) for d in offsets if i + d < n]
+
+
+# ----------------------------------------------------------------------------- picture
+def draw_model(model: colmap.SfMModel, path: Path, size: int = 800) -> Path:
+    """Top-down view (onto the plane orthogonal to the cameras' mean 'up' direction) of the
+    3D points (their colours) and cameras (dot + viewing direction), drawn with OpenCV."""
+    cams = [im for im in model.images.values() if im.registered]
+    canvas = np.full((size, size, 3), 255, np.uint8)
+    if not cams:
+        cv2.putText(canvas, "no registered images", (20, size // 2), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.8, (0, 0, 200), 2, cv2.LINE_AA)
+    else:
+        up = np.mean([im.R.T @ np.array([0.0, -1.0, 0.0]) for im in cams], 0)
+        up /= max(np.linalg.norm(up), 1e-12)
+        a = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
+        a /= np.linalg.norm(a)
+        b = np.cross(up, a)
+        centers = np.array([im.center for im in cams])
+        pts = model.xyz
+        both = np.concatenate([centers, pts]) if len(pts) else centers
+        uv = both @ np.stack([a, b], 1)
+        lo, hi = np.percentile(uv, 2, 0), np.percentile(uv, 98, 0)
+        lo = np.minimum(lo, (centers @ np.stack([a, b], 1)).min(0))
+        hi = np.maximum(hi, (centers @ np.stack([a, b], 1)).max(0))
+        scale = 0.9 * size / max(float((hi - lo).max()), 1e-9)
+        mid = (lo + hi) / 2
+
+        def to_px(x):
+            q = (np.asarray(x).reshape(-1, 3) @ np.stack([a, b], 1) - mid) * scale + size / 2
+            return np.round(q).astype(int)
+
+        if len(pts):
+            cols = (model.colors if model.colors is not None
+                    else np.full((len(pts), 3), 80, np.uint8))
+            xy = to_px(pts)
+            for dx in (-1, 0, 1):  # 3x3 dots, vectorised
+                for dy in (-1, 0, 1):
+                    x, y = xy[:, 0] + dx, xy[:, 1] + dy
+                    ok = (x >= 0) & (x < size) & (y >= 0) & (y < size)
+                    canvas[y[ok], x[ok]] = cols[ok][:, ::-1]  # RGB -> BGR
+        arrow = 0.04 * size / scale
+        for im, (x, y) in zip(cams, to_px(centers)):
+            d = im.R[2]  # viewing direction in world
+            (x2, y2), = to_px(im.center + arrow * d)
+            cv2.line(canvas, (x, y), (x2, y2), (200, 60, 0), 2, cv2.LINE_AA)
+            cv2.circle(canvas, (x, y), 4, (0, 0, 220), -1, cv2.LINE_AA)
+    st = colmap.model_stats(model)
+    text = (f"{st['num_reg_images']}/{st['num_images']} images, {st['num_points3D']} points, "
+            f"track {st['mean_track_length']:.2f}, reproj {st['mean_reprojection_error']:.2f}px")
+    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    if not cv2.imwrite(str(tmp), canvas):
+        raise OSError(f"Could not write {path}")
+    os.replace(tmp, path)
+    return path
+
+
+# ----------------------------------------------------------------------------- main
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
+         camera_mode: str = "auto", camera_model: str = "SIMPLE_RADIAL",
+         camera_params: str | None = None, image_list: Path | None = None,
+         features: Path | None = None, matches: Path | None = None, weights: str | None = None,
+         overwrite: bool = False, verbose: bool = False) -> Path:
+    """Images -> pairs -> CasP matches -> COLMAP model; returns ``outputs / "sfm"``.
+
+    ``conf`` overrides ``confs["casp_sfm"]``. ``camera_params`` (e.g. "f,cx,cy,k", COLMAP
+    convention) fixes the initial intrinsics of ``camera_model``. ``features`` + ``matches``
+    (hloc h5, pixel centres at integers) skip matching. Raises :class:`ReconstructionError`
+    (after writing ``summary.json``) when no model can be built."""
+    conf = merge(confs["casp_sfm"], conf or {})
+    images, outputs = Path(images), Path(outputs)
+    if camera_mode not in colmap.CAMERA_MODES:
+        raise ValueError(f"camera_mode must be one of {colmap.CAMERA_MODES}, got {camera_mode!r}")
+    if (features is None) != (matches is None):
+        raise ValueError("Give both --features and --matches (precomputed), or neither")
+    names = (parse_image_list(image_list, with_intrinsics=False) if image_list is not None
+             else list_images(images))
+    for n in names:
+        if not (images / n).is_file():
+            raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
+    if len(names) < 2:
+        raise ValueError(f"Reconstruction needs at least 2 images, found {len(names)} in {images}")
+    outputs.mkdir(parents=True, exist_ok=True)
+    sfm_dir = outputs / "sfm"
+    summary_path = sfm_dir / "summary.json"
+    inputs = {"images": str(images), "pairs": str(pairs) if pairs else None,
+              "features": str(features) if features else None,
+              "matches": str(matches) if matches else None, "camera_mode": camera_mode,
+              "camera_model": camera_model, "camera_params": camera_params,
+              "weights": weights, "num_images": len(names)}
+    if summary_path.exists() and not overwrite:
+        old = json.loads(summary_path.read_text())
+        if old.get("conf") != json.loads(to_json(conf)) or old.get("inputs") != inputs:
+            raise ValueError(f"{sfm_dir} holds a reconstruction made with another conf or inputs "
+                             f"(see {summary_path}); pass overwrite=True / --overwrite")
+        if old.get("status") == "ok" and (sfm_dir / "images.bin").exists():
+            logger.info("Reconstruction already done in %s; skipping.", sfm_dir)
+            return sfm_dir
+    logger.info("Reconstruct conf: %s", to_json(conf))
+    colmap.check_version()
+    timings: dict[str, float] = {}
+
+    # 1. pairs
+    t0 = time.perf_counter()
+    if pairs is not None:
+        pair_list = parse_pairs(pairs)
+        pairs_path = Path(pairs)
+        skip_missing = False
+    else:
+        pair_list = pairs_for_images(names, **conf["pairs"])
+        pairs_path = write_pairs(outputs / "pairs-sfm.txt", pair_list)
+        skip_missing = features is not None
+        logger.info("%d pairs for %d images (%s).", len(pair_list), len(names),
+                    "exhaustive" if len(names) <= conf["pairs"]["exhaustive_max_images"]
+                    else "sequential window + logarithmic links")
+    timings["pairs"] = time.perf_counter() - t0
+
+    # 2. matching
+    t0 = time.perf_counter()
+    if features is None:
+        from . import match_pairs  # imported lazily: pulls in torch and the model
+        matcher_conf = conf["matcher"]
+        if isinstance(matcher_conf, str):
+            if matcher_conf not in match_pairs.confs:
+                raise ValueError(f"Unknown matcher preset {matcher_conf!r}; "
+                                 f"known: {sorted(match_pairs.confs)}")
+            matcher_conf = match_pairs.confs[matcher_conf]
+        features, matches = match_pairs.main(matcher_conf, pairs_path, images, export_dir=outputs,
+                                             overwrite=overwrite, weights=weights)
+    timings["matching"] = time.perf_counter() - t0
+
+    # 3. database
+    t0 = time.perf_counter()
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    database = sfm_dir / "database.db"
+    name_to_id = colmap.import_images(database, images, names, camera_mode=camera_mode,
+                                      camera_model=camera_model, camera_params=camera_params,
+                                      verbose=verbose)
+    skip_ver = conf["skip_geometric_verification"]
+    cfg = ("calibrated" if camera_params else "uncalibrated") if skip_ver else None
+    import_stats = import_features_and_matches(database, name_to_id, Path(features), Path(matches),
+                                               pair_list, conf["min_match_score"], cfg,
+                                               skip_missing_pairs=skip_missing)
+    if not skip_ver:
+        v = conf["verification"]
+        colmap.verify_matches(database, pairs_path, max_error=v["max_error"],
+                              max_num_trials=v["max_num_trials"],
+                              min_inlier_ratio=v["min_inlier_ratio"],
+                              min_num_inliers=v["min_num_inliers"], seed=conf["seed"],
+                              verbose=verbose)
+    db_stats = colmap.database_stats(database)
+    timings["database"] = time.perf_counter() - t0
+    logger.info("Database: %d images, %d keypoints, %d/%d pairs verified, %d inlier matches.",
+                db_stats["num_images"], db_stats["num_keypoints"], db_stats["num_verified_pairs"],
+                db_stats["num_matched_pairs"], db_stats["num_inlier_matches"])
+
+    # 4. mapping
+    t0 = time.perf_counter()
+    models = colmap.incremental_mapping(database, sfm_dir / "models", image_dir=images,
+                                        options=conf["mapper"], num_threads=conf["num_threads"],
+                                        seed=conf["seed"], verbose=verbose, progress=True)
+    timings["mapping"] = time.perf_counter() - t0
+    summary = {"status": "ok", "conf": json.loads(to_json(conf)), "inputs": inputs,
+               "features": str(features), "matches": str(matches), "pairs": str(pairs_path),
+               "num_pairs": len(pair_list), "import": import_stats, "database": db_stats,
+               "timings": timings}
+    if not models:
+        summary.update({"status": "failed", "num_models": 0,
+                        "reason": (f"COLMAP built no model from {len(names)} images: "
+                                   f"{db_stats['num_verified_pairs']} verified pairs, "
+                                   f"{db_stats['num_inlier_matches']} inlier matches")})
+        _write_json(summary_path, summary)
+        raise ReconstructionError(summary["reason"] + f" (see {summary_path})")
+
+    # 5. keep the largest, report the others, summary + picture
+    best_dir, best_stats = models[0]
+    for f in ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"):
+        if (sfm_dir / f).exists():
+            (sfm_dir / f).unlink()
+    tmp = sfm_dir / ".best.tmp"
+    tmp.mkdir(exist_ok=True)
+    for f in best_dir.iterdir():
+        (tmp / f.name).write_bytes(f.read_bytes())
+    move_model(tmp, sfm_dir)
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    model = colmap.read_model(sfm_dir)
+    registered = sorted(im.name for im in model.images.values() if im.registered)
+    summary.update({
+        **best_stats, "num_models": len(models), "best_model": str(best_dir),
+        "other_models": [{"path": str(d), **s} for d, s in models[1:]],
+        "registered": registered,
+        "unregistered": sorted(set(names) - set(registered)),
+    })
+    if len(models) > 1:
+        logger.warning("%d other model(s) were built and not kept: %s", len(models) - 1,
+                       [(s["num_reg_images"], s["num_points3D"]) for _, s in models[1:]])
+    draw_model(model, sfm_dir / "reconstruction.png")
+    _write_json(summary_path, summary)
+    logger.info("Reconstruction: %d / %d images registered, %d points, mean track length %.2f, "
+                "mean reprojection error %.3f px -> %s", best_stats["num_reg_images"], len(names),
+                best_stats["num_points3D"], best_stats["mean_track_length"],
+                best_stats["mean_reprojection_error"], sfm_dir)
+    return sfm_dir
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.reconstruct",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--images", type=Path, required=True, help="image directory")
+    parser.add_argument("--outputs", type=Path, required=True, help="output directory")
+    parser.add_argument("--pairs", type=Path, default=None,
+                        help="pairs file, default: generated (see module docs)")
+    parser.add_argument("--conf", default="casp_sfm", choices=list(confs),
+                        help="preset, default: %(default)s")
+    parser.add_argument("--camera_mode", default="auto", choices=colmap.CAMERA_MODES,
+                        help="how images share cameras, default: %(default)s")
+    parser.add_argument("--camera_model", default="SIMPLE_RADIAL",
+                        help="COLMAP camera model, default: %(default)s")
+    parser.add_argument("--camera_params", default=None,
+                        help="initial intrinsics 'p1,p2,...' (COLMAP order/convention)")
+    parser.add_argument("--image_list", type=Path, default=None,
+                        help="only these images (one name per line), default: all")
+    parser.add_argument("--features", type=Path, default=None, help="precomputed features h5")
+    parser.add_argument("--matches", type=Path, default=None, help="precomputed matches h5")
+    parser.add_argument("--weights", default=None, help="CasP weights (name or path)")
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--verbose", action="store_true", help="show COLMAP's output")
+    parser.add_argument("overrides", nargs="*", default=[],
+                        help="conf overrides key.sub=value, "
+                             "e.g. mapper.ba_refine_focal_length=False")
+    return parser
+
+
+def cli(argv=None) -> Path | None:
+    args = vars(build_parser().parse_args(argv))
+    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
+    try:
+        out = main(conf=conf, **args)
+    except ReconstructionError as e:
+        print(f"Reconstruction failed: {e}", file=sys.stderr)
+        sys.exit(1)
+    s = json.loads((out / "summary.json").read_text())
+    print(f"Registered {s['num_reg_images']} / {s['inputs']['num_images']} images, "
+          f"{s['num_points3D']} points, track length {s['mean_track_length']:.2f}, "
+          f"reprojection error {s['mean_reprojection_error']:.3f} px -> {out}")
+    return out
+
+
+if __name__ == "__main__":
+    cli()

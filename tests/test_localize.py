@@ -1,0 +1,149 @@
+"""localize_sfm.main: held-out synthetic views localized from exact 2D-3D matches."""
+import json
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from casp_hloc import colmap, evaluate, localize_sfm, triangulation
+from casp_hloc.synthetic import make_scene, orbit_views, write_tracks
+from casp_hloc.utils import h5
+from casp_hloc.utils.poses import read_poses, rotmat_to_qvec, write_poses
+
+QUERIES = (2, 5)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("loc")
+    scene = make_scene(seed=2)
+    # odd, portrait image size on purpose (principal point at a half pixel)
+    views = orbit_views(8, width=313, height_px=471, fov_deg=45, arc_deg=100, seed=2, jitter=0.1)
+    tracks = scene.make_tracks(views, num_points=2500, seed=2)
+    db = [i for i in range(len(views)) if i not in QUERIES]
+    write_tracks(tracks, views, d / "feats.h5", d / "matches.h5",
+                 pairs=[(i, j) for i in db for j in db if i < j], pairs_file=d / "pairs-db.txt")
+    write_tracks(tracks, views, d / "feats.h5", d / "matches.h5",
+                 pairs=[(q, i) for q in QUERIES for i in db], pairs_file=d / "pairs-loc.txt")
+    ref = colmap.write_model(d / "ref", {k + 1: views[i].camera for k, i in enumerate(db)},
+                             [(k + 1, views[i].name, k + 1, views[i].R, views[i].t)
+                              for k, i in enumerate(db)])
+    sfm = triangulation.main(d / "sfm", ref, None, d / "pairs-db.txt", d / "feats.h5",
+                             d / "matches.h5", conf={"num_threads": 1})
+    queries = d / "queries.txt"
+    queries.write_text("".join(
+        f"{views[q].name} PINHOLE 313 471 " + " ".join(map(str, views[q].camera["params"])) + "\n"
+        for q in QUERIES))
+    gt = write_poses(d / "gt.txt", {views[q].name: (views[q].qvec, views[q].t) for q in QUERIES})
+    return d, views, sfm, queries, gt
+
+
+@pytest.mark.parametrize("clustering", [False, True])
+def test_localization_is_exact(setup, tmp_path, clustering):
+    d, views, sfm, queries, gt = setup
+    results = localize_sfm.main(sfm, queries, d / "pairs-loc.txt", d / "feats.h5", d / "matches.h5",
+                                tmp_path / "poses.txt", covisibility_clustering=clustering)
+    report = evaluate.evaluate(results, gt, "aachen")
+    assert report["num_localized"] == len(QUERIES)
+    for rot, trans in report["errors"].values():
+        assert rot < 0.1 and trans < 0.01  # the issue's bar
+        # exact data: far tighter (a forgotten +0.5 px shift costs ~0.08 deg / ~1 cm here)
+        assert rot < 0.005 and trans < 1e-3
+    assert report["recall"] == [1.0, 1.0, 1.0]
+    summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
+    assert summary["num_localized"] == 2 and summary["failed"] == {}
+    with open(tmp_path / "poses.txt_logs.pkl", "rb") as f:
+        logs = pickle.load(f)
+    log = logs["loc"][views[QUERIES[0]].name]
+    assert log["status"] == "localized" and log["PnP_ret"]["num_inliers"] > 50
+
+
+def test_failures_are_counted_not_replaced(setup, tmp_path):
+    d, views, sfm, queries, gt = setup
+    # matches file where every query-db pair is empty -> all queries fail
+    empty = tmp_path / "empty.h5"
+    db = [i for i in range(len(views)) if i not in QUERIES]
+    for q in QUERIES:
+        n = len(h5.read_keypoints(d / "feats.h5", views[q].name))
+        for i in db:
+            h5.write_matches(empty, views[q].name, views[i].name, np.full(n, -1, np.int32),
+                             np.zeros(n, np.float32))
+    results = localize_sfm.main(sfm, queries, d / "pairs-loc.txt", d / "feats.h5", empty,
+                                tmp_path / "poses.txt")
+    assert read_poses(results) == {}
+    summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
+    assert summary["num_localized"] == 0 and summary["status_counts"]["no_matches"] == 2
+    report = evaluate.evaluate(results, gt, "aachen")
+    assert report["recall"] == [0.0, 0.0, 0.0] and len(report["missing"]) == 2
+
+
+def test_min_inlier_rule_and_missing_retrieval(setup, tmp_path):
+    d, views, sfm, queries, gt = setup
+    retrieval = tmp_path / "ret.txt"
+    db0 = [i for i in range(len(views)) if i not in QUERIES][0]
+    retrieval.write_text(f"{views[QUERIES[0]].name} {views[db0].name}\n")  # second query absent
+    results = localize_sfm.main(sfm, queries, retrieval, d / "feats.h5", d / "matches.h5",
+                                tmp_path / "poses.txt", min_num_inliers=100000)
+    summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
+    assert summary["status_counts"]["too_few_inliers"] == 1
+    assert summary["status_counts"]["no_retrieval"] == 1
+    assert read_poses(results) == {}
+    # a changed conf over an existing result needs overwrite
+    with pytest.raises(ValueError, match="overwrite"):
+        localize_sfm.main(sfm, queries, retrieval, d / "feats.h5", d / "matches.h5",
+                          tmp_path / "poses.txt")
+
+
+def test_cli(setup, tmp_path):
+    d, views, sfm, queries, gt = setup
+    r = subprocess.run([sys.executable, "-m", "casp_hloc.localize_sfm", "--help"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "--covisibility_clustering" in r.stdout
+    out = localize_sfm.cli(["--reference_sfm", str(sfm), "--queries", str(queries),
+                            "--retrieval", str(d / "pairs-loc.txt"), "--features",
+                            str(d / "feats.h5"), "--matches", str(d / "matches.h5"),
+                            "--results", str(tmp_path / "p.txt"), "ransac.max_error=4.0"])
+    assert len(read_poses(out)) == 2
+    s = json.loads((tmp_path / "p.txt_summary.json").read_text())
+    assert s["conf"]["ransac"]["max_error"] == 4.0
+
+
+@pytest.mark.slow
+@pytest.mark.shared
+def test_strecha_triangulate_and_localize_with_sift(shared_dir, tmp_path):
+    """Real data, the hloc route end to end with OpenCV SIFT h5 files: triangulate
+    fountain-P11 from its ground-truth poses without two images, then localize them."""
+    from pathlib import Path
+    scene = shared_dir / "data" / "multiview_strecha" / "fountain-P11"
+    if not scene.exists():
+        pytest.skip(f"{scene} not available")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_sfm import sift_h5
+
+    gt = colmap.read_model(scene / "colmap_text")
+    by_name = {im.name: im for im in gt.images.values()}
+    queries = ["0003.jpg", "0007.jpg"]
+    db = sorted(n for n in by_name if n not in queries)
+    ref = colmap.write_model(tmp_path / "ref", gt.cameras,
+                             [(by_name[n].image_id, n, by_name[n].camera_id, by_name[n].R,
+                               by_name[n].t) for n in db])
+    pairs_db = [(a, b) for i, a in enumerate(db) for b in db[i + 1:]]
+    pairs_loc = [(q, n) for q in queries for n in db]
+    feats, matches = sift_h5(scene / "images", tmp_path, sorted(by_name), pairs_db + pairs_loc,
+                             num_features=4096)
+    (tmp_path / "pairs-db.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs_db))
+    (tmp_path / "pairs-loc.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs_loc))
+    sfm = triangulation.main(tmp_path / "sfm", ref, None, tmp_path / "pairs-db.txt", feats,
+                             matches, conf={"num_threads": 2})
+    assert colmap.model_stats(sfm)["num_points3D"] > 2000
+    qlist = [(q, gt.cameras[by_name[q].camera_id]) for q in queries]
+    results = localize_sfm.main(sfm, qlist, tmp_path / "pairs-loc.txt", feats, matches,
+                                tmp_path / "poses.txt")
+    gt_poses = write_poses(tmp_path / "gt.txt", {q: (rotmat_to_qvec(by_name[q].R), by_name[q].t)
+                                                 for q in queries})
+    report = evaluate.evaluate(results, gt_poses, "aachen")
+    assert report["num_localized"] == 2
+    for rot, trans in report["errors"].values():
+        assert rot < 0.5 and trans < 0.05

@@ -1,0 +1,182 @@
+"""reconstruct.main end to end on rendered synthetic images with exact matches, and
+pairs_from_covisibility."""
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from casp_hloc import colmap, evaluate, pairs_from_covisibility, reconstruct
+from casp_hloc.synthetic import make_scene, orbit_views, write_images, write_tracks
+from casp_hloc.utils import h5
+from casp_hloc.utils.parsers import parse_pairs
+
+FAST = {"num_threads": 1}
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    scene = make_scene(seed=3)
+    views = orbit_views(6, width=320, height_px=240, arc_deg=90, seed=3, jitter=0.1)
+    write_images(scene, views, d / "images", supersample=1)
+    tracks = scene.make_tracks(views, num_points=2500, seed=3)
+    write_tracks(tracks, views, d / "feats.h5", d / "matches.h5")
+    K = views[0].K
+    params = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+    return d, views, tracks, params
+
+
+def test_pairs_strategy():
+    names = [f"{i:03d}.jpg" for i in range(100)]
+    small = reconstruct.pairs_for_images(names[:10])
+    assert len(small) == 45
+    big = reconstruct.pairs_for_images(names, exhaustive_max_images=50, window=5)
+    assert len(set(big)) == len(big) and all(a < b for a, b in big)
+    # window neighbours + power-of-two links (8, 16, 32, 64) for every image that has them
+    expected = sum(100 - k for k in (1, 2, 3, 4, 5, 8, 16, 32, 64))
+    assert len(big) == expected
+    assert ("000.jpg", "064.jpg") in big and ("000.jpg", "006.jpg") not in big
+
+
+def _gt_poses(views):
+    return {v.name: (v.R, v.t) for v in views}
+
+
+def test_reconstruct_registers_every_view(setup, tmp_path):
+    d, views, tracks, params = setup
+    out = reconstruct.main(d / "images", tmp_path / "out", conf=FAST, camera_model="PINHOLE",
+                           camera_params=params, features=d / "feats.h5", matches=d / "matches.h5")
+    assert out == tmp_path / "out" / "sfm"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["num_reg_images"] == len(views) and s["unregistered"] == []
+    assert s["num_points3D"] > 300 and s["mean_track_length"] > 2.5
+    assert s["mean_reprojection_error"] < 0.01
+    assert len(parse_pairs(tmp_path / "out" / "pairs-sfm.txt")) == 15
+    model = colmap.read_model(out)
+    est = {im.name: (im.R, im.t) for im in model.images.values() if im.registered}
+    acc = evaluate.sfm_accuracy(est, _gt_poses(views))
+    assert acc["max_rotation_error_deg"] < 0.01 and acc["max_center_error"] < 1e-3
+    img = cv2.imread(str(out / "reconstruction.png"))
+    assert img is not None and img.shape == (800, 800, 3) and (img < 250).any()
+    # resume: same call returns immediately; other conf refuses
+    stamp = (out / "summary.json").stat().st_mtime_ns
+    reconstruct.main(d / "images", tmp_path / "out", conf=FAST, camera_model="PINHOLE",
+                     camera_params=params, features=d / "feats.h5", matches=d / "matches.h5")
+    assert (out / "summary.json").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="overwrite"):
+        reconstruct.main(d / "images", tmp_path / "out", conf={**FAST, "seed": 1},
+                         camera_model="PINHOLE", camera_params=params, features=d / "feats.h5",
+                         matches=d / "matches.h5")
+
+
+def test_reconstruct_unknown_intrinsics(setup, tmp_path):
+    d, views, tracks, params = setup
+    out = reconstruct.main(d / "images", tmp_path / "out", conf=FAST, camera_mode="single",
+                           features=d / "feats.h5", matches=d / "matches.h5")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["num_reg_images"] == len(views) and s["num_cameras"] == 1
+    model = colmap.read_model(out)
+    cam = next(iter(model.cameras.values()))
+    assert cam["model"] == "SIMPLE_RADIAL"
+    assert cam["params"][0] == pytest.approx(views[0].K[0, 0], rel=0.01)  # focal recovered
+
+
+def test_pairs_from_covisibility(setup, tmp_path):
+    d, views, tracks, params = setup
+    sfm = reconstruct.main(d / "images", tmp_path / "out", conf=FAST, camera_model="PINHOLE",
+                           camera_params=params, features=d / "feats.h5", matches=d / "matches.h5")
+    out = pairs_from_covisibility.main(sfm, tmp_path / "covis.txt", num_matched=2)
+    lines = [ln.split() for ln in out.read_text().splitlines()]
+    assert len(lines) == 2 * len(views)
+    model = colmap.read_model(sfm)
+    covis = colmap.covisibility(model)
+    ids = model.name_to_id()
+    for a, b in lines[:2]:  # the top-2 of the first image are its most covisible ones
+        top = sorted(covis[ids[a]].values(), reverse=True)[:2]
+        assert covis[ids[a]][ids[b]] in top
+    r = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_covisibility", "--help"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "--num_matched" in r.stdout
+    with pytest.raises(ValueError):
+        pairs_from_covisibility.main(sfm, tmp_path / "x.txt", num_matched=0)
+
+
+def test_degenerate_inputs(setup, tmp_path):
+    d, views, tracks, params = setup
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / views[0].name).write_bytes((d / "images" / views[0].name).read_bytes())
+    with pytest.raises(ValueError, match="at least 2 images"):
+        reconstruct.main(one, tmp_path / "o1", conf=FAST, features=d / "feats.h5",
+                         matches=d / "matches.h5")
+    with pytest.raises(ValueError, match="both"):
+        reconstruct.main(d / "images", tmp_path / "o2", features=d / "feats.h5")
+    # no matches at all: a clear failure, with the reason in summary.json
+    empty = tmp_path / "empty.h5"
+    for i in range(len(views)):
+        for j in range(i + 1, len(views)):
+            n = len(tracks.keypoints[i])
+            h5.write_matches(empty, views[i].name, views[j].name, np.full(n, -1, np.int32),
+                             np.zeros(n, np.float32))
+    with pytest.raises(reconstruct.ReconstructionError, match="no model"):
+        reconstruct.main(d / "images", tmp_path / "o3", conf=FAST, camera_model="PINHOLE",
+                         camera_params=params, features=d / "feats.h5", matches=empty)
+    s = json.loads((tmp_path / "o3" / "sfm" / "summary.json").read_text())
+    assert s["status"] == "failed" and s["database"]["num_inlier_matches"] == 0
+
+
+def test_cli(setup, tmp_path):
+    d, views, tracks, params = setup
+    r = subprocess.run([sys.executable, "-m", "casp_hloc.reconstruct", "--help"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "--camera_mode" in r.stdout and "--features" in r.stdout
+    out = reconstruct.cli(["--images", str(d / "images"), "--outputs", str(tmp_path / "o"),
+                           "--features", str(d / "feats.h5"), "--matches", str(d / "matches.h5"),
+                           "--conf", "casp_sfm_fixed_intrinsics", "--camera_model", "PINHOLE",
+                           "--camera_params", params, "num_threads=1"])
+    s = json.loads((out / "summary.json").read_text())
+    assert s["num_reg_images"] == len(views)
+    assert s["conf"]["mapper"]["ba_refine_focal_length"] is False
+
+
+def _matcher_conf(**model):
+    from casp_hloc import match_pairs
+    from casp_hloc.conf import merge
+    return merge(match_pairs.confs["casp_sfm"], {"model": model, "batch_size": 1, "num_workers": 0})
+
+
+def test_reconstruct_runs_match_pairs(setup, tmp_path):
+    """The matching step is wired to casp_hloc.match_pairs (random weights: only the plumbing
+    is checked: files written, the outcome is a model or a clear ReconstructionError)."""
+    d, views, tracks, params = setup
+    lst = tmp_path / "list.txt"
+    lst.write_text("".join(v.name + "\n" for v in views[:2]))
+    conf = {**FAST, "matcher": _matcher_conf(threshold=0.0, resize_max=128)}
+    try:
+        out = reconstruct.main(d / "images", tmp_path / "o", conf=conf, image_list=lst,
+                               camera_model="PINHOLE", camera_params=params, weights="random")
+        assert json.loads((out / "summary.json").read_text())["status"] == "ok"
+    except reconstruct.ReconstructionError:
+        s = json.loads((tmp_path / "o" / "sfm" / "summary.json").read_text())
+        assert s["status"] == "failed"
+    s = json.loads((tmp_path / "o" / "sfm" / "summary.json").read_text())
+    assert s["num_pairs"] == 1 and s["import"]["num_keypoints"] > 0
+    assert h5.list_h5_names(s["features"]) == sorted(v.name for v in views[:2])
+
+
+@pytest.mark.slow
+def test_reconstruct_with_shipped_weights(setup, tmp_path):
+    from casp_hloc.weights import DEFAULT_WEIGHTS, resolve_weights
+    try:
+        resolve_weights(DEFAULT_WEIGHTS)
+    except Exception as e:  # weights not shipped yet
+        pytest.skip(f"no shipped weights: {e}")
+    d, views, tracks, params = setup
+    out = reconstruct.main(d / "images", tmp_path / "o",
+                           conf={**FAST, "matcher": _matcher_conf(resize_max=320)},
+                           camera_model="PINHOLE", camera_params=params)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["num_reg_images"] == len(views)

@@ -1,0 +1,148 @@
+"""triangulation.main: known poses + exact matches in hloc files -> exact 3D points."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from casp_hloc import colmap, triangulation
+from casp_hloc.synthetic import make_scene, orbit_views, write_tracks
+from casp_hloc.utils import h5
+
+FAST = {"num_threads": 1}
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tri")
+    scene = make_scene(seed=1)
+    views = orbit_views(5, width=320, height_px=240, seed=1, jitter=0.1)
+    tracks = scene.make_tracks(views, num_points=1500, seed=1)
+    pairs = write_tracks(tracks, views, d / "feats.h5", d / "matches.h5",
+                         pairs_file=d / "pairs.txt")
+    ref = colmap.write_model(d / "ref", {i + 1: v.camera for i, v in enumerate(views)},
+                             [(i + 1, v.name, i + 1, v.R, v.t) for i, v in enumerate(views)])
+    return d, views, tracks, ref, pairs
+
+
+def _check_points(sfm_dir, views, tracks, tol):
+    model = colmap.read_model(sfm_dir)
+    n = 0
+    for i, v in enumerate(views):
+        im = model.image_by_name(v.name)
+        sel = im.point3D_ids >= 0
+        err = np.linalg.norm(model.lookup_xyz(im.point3D_ids[sel])
+                             - tracks.points3D[tracks.point_ids[i][sel]], axis=1)
+        assert err.max() < tol
+        n += sel.sum()
+    return model, n
+
+
+@pytest.mark.parametrize("conf", ["default", "ransac", "no_verification"])
+def test_triangulation_recovers_points(setup, tmp_path, conf):
+    d, views, tracks, ref, _ = setup
+    out = triangulation.main(tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5",
+                             d / "matches.h5", conf={**triangulation.confs[conf], **FAST})
+    assert out == tmp_path / "sfm"
+    model, n_obs = _check_points(out, views, tracks, tol=1e-4)
+    n_multi = (np.bincount(np.concatenate(tracks.point_ids)) >= 3).sum()
+    assert len(model.point3D_ids) >= 0.98 * n_multi
+    rec = json.loads((out / "triangulation.json").read_text())
+    assert rec["conf"]["verification"] == triangulation.confs[conf]["verification"]
+    assert rec["stats"]["num_points3D"] == len(model.point3D_ids)
+    assert rec["stats"]["mean_reprojection_error"] < 1e-3
+    # poses are unchanged
+    for v in views:
+        np.testing.assert_allclose(model.image_by_name(v.name).R, v.R, atol=1e-12)
+
+
+def test_epipolar_filter_removes_wrong_matches(setup, tmp_path):
+    d, views, tracks, ref, pairs = setup
+    rng = np.random.default_rng(0)
+    matches = tmp_path / "noisy.h5"
+    n_bad = 0
+    for i in range(len(views)):
+        for j in range(i + 1, len(views)):
+            m0 = np.full(len(tracks.keypoints[i]), -1, np.int32)
+            m = tracks.matches(i, j)
+            m0[m[:, 0]] = m[:, 1]
+            free0 = np.flatnonzero(m0 < 0)
+            free1 = np.setdiff1d(np.arange(len(tracks.keypoints[j])), m[:, 1])
+            k = min(30, len(free0), len(free1))
+            m0[rng.choice(free0, k, replace=False)] = rng.choice(free1, k, replace=False)
+            n_bad += k
+            h5.write_matches(matches, views[i].name, views[j].name, m0,
+                             np.ones(len(m0), np.float32))
+    out = triangulation.main(tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5", matches,
+                             conf=FAST, max_epipolar_error=1.0)
+    rec = json.loads((out / "triangulation.json").read_text())
+    assert rec["conf"]["max_epipolar_error"] == 1.0
+    ver = rec["stats"]["verification"]
+    n_true = sum(len(tracks.matches(i, j)) for i in range(5) for j in range(i + 1, 5))
+    assert n_true <= ver["inliers"] < n_true + 0.2 * n_bad
+    _check_points(out, views, tracks, tol=1e-4)
+
+
+def test_resume_and_conf_change(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    args = (tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5", d / "matches.h5")
+    triangulation.main(*args, conf=FAST)
+    stamp = (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns
+    triangulation.main(*args, conf=FAST)  # same conf: nothing redone
+    assert (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="overwrite"):
+        triangulation.main(*args, conf=FAST, max_epipolar_error=2.0)
+    triangulation.main(*args, conf=FAST, max_epipolar_error=2.0, overwrite=True)
+    rec = json.loads((tmp_path / "sfm" / "triangulation.json").read_text())
+    assert rec["conf"]["max_epipolar_error"] == 2.0
+
+
+def test_no_matches_gives_empty_model(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    matches = tmp_path / "empty.h5"
+    for i in range(len(views)):
+        for j in range(i + 1, len(views)):
+            n = len(tracks.keypoints[i])
+            h5.write_matches(matches, views[i].name, views[j].name, np.full(n, -1, np.int32),
+                             np.zeros(n, np.float32))
+    out = triangulation.main(tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5", matches,
+                             conf=FAST)
+    rec = json.loads((out / "triangulation.json").read_text())
+    assert rec["stats"]["num_points3D"] == 0 and rec["stats"]["num_reg_images"] == len(views)
+
+
+def test_bad_inputs_are_named(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    bad_pairs = tmp_path / "pairs.txt"
+    bad_pairs.write_text(f"{views[0].name} unknown.png\n")
+    with pytest.raises(ValueError, match="unknown.png"):
+        triangulation.main(tmp_path / "a", ref, None, bad_pairs, d / "feats.h5", d / "matches.h5",
+                           conf=FAST)
+    other = tmp_path / "other.h5"
+    h5.write_matches(other, views[0].name, views[1].name,
+                     np.full(len(tracks.keypoints[0]), -1, np.int32),
+                     np.zeros(len(tracks.keypoints[0]), np.float32))
+    with pytest.raises(ValueError, match="missing from the matches"):
+        triangulation.main(tmp_path / "b", ref, None, d / "pairs.txt", d / "feats.h5", other,
+                           conf=FAST)
+    with pytest.raises(FileNotFoundError, match="reference model"):
+        triangulation.main(tmp_path / "c", tmp_path / "nope", None, d / "pairs.txt", d / "feats.h5",
+                           d / "matches.h5")
+    with pytest.raises(ValueError, match="Unknown configuration key"):
+        triangulation.main(tmp_path / "d", ref, None, d / "pairs.txt", d / "feats.h5",
+                           d / "matches.h5", conf={"max_error": 3})
+
+
+def test_cli(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    r = subprocess.run([sys.executable, "-m", "casp_hloc.triangulation", "--help"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "--max_epipolar_error" in r.stdout
+    out = triangulation.cli(["--sfm_dir", str(tmp_path / "sfm"), "--reference_model", str(ref),
+                             "--pairs", str(d / "pairs.txt"), "--features", str(d / "feats.h5"),
+                             "--matches", str(d / "matches.h5"), "--conf", "strict",
+                             "num_threads=1", "mapper.triangulation.min_angle=2.0"])
+    rec = json.loads((out / "triangulation.json").read_text())
+    assert rec["conf"]["max_epipolar_error"] == 2.0
+    assert rec["conf"]["mapper"]["triangulation"]["min_angle"] == 2.0
