@@ -1,0 +1,290 @@
+"""Aachen Day-Night v1.1: the expected layout, its checker, and an embedded mini dataset.
+
+    python -m casp_hloc.datasets.aachen [--dataset_root DIR] [--variant default|small] [--overwrite]
+
+Layout (hloc's ``datasets/aachen_v1.1``; the mini dataset writes exactly this)::
+
+    <dataset>/
+      images_upright/db/*.jpg                              database images
+      images_upright/sequences/nexus4_sequences/...png     extra v1.1 database frames
+      images_upright/query/day/<camera>/*.jpg              day queries
+      images_upright/query/night/<camera>/*.jpg            night queries
+      3D-models/aachen_v_1_1/{cameras,images,points3D}.bin reference COLMAP model (poses + points)
+      queries/day_time_queries_with_intrinsics.txt         name SIMPLE_RADIAL W H f cx cy k
+      queries/night_time_queries_with_intrinsics.txt
+
+(``images/images_upright/`` is accepted too.) The mini dataset adds, beside the official
+layout: ``pairs/pairs-query-gt<k>.txt`` (a retrieval-style query -> database list ranked by
+ground-truth view overlap, top-1 first, plus one distractor per query),
+``ground_truth/poses_day.txt`` / ``poses_night.txt`` (cam_from_world, Aachen submission
+format) and the manifest ``casp_hloc_mini.json``.
+
+The mini scene is :mod:`casp_hloc.synthetic` (textured ground, walls and boxes; world unit
+= 1 m), rendered exactly: database images (320x240) from an arc around it, day queries in between
+with mild photometric change, "night" queries darkened, colour-cast, blurred and noisy.
+The reference model's 2D points are exact projections of random surface points plus 0.3 px
+noise (like a SIFT model: it only provides poses, intrinsics and covisibility).
+Pixel convention: keypoints are handled in the hloc convention (pixel centres at integers);
+camera parameters are COLMAP's (principal point (W/2, H/2) for a centred camera).
+"""
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .common import (build_cached, colmap_binary_counts, default_root, overlap_scores,
+                     photometric, pose_lines, read_manifest, write_colmap_binary, write_image,
+                     write_text)
+
+GENERATOR_VERSION = 1
+MODEL_DIR = "3D-models/aachen_v_1_1"
+QUERY_LISTS = {"day": "queries/day_time_queries_with_intrinsics.txt",
+               "night": "queries/night_time_queries_with_intrinsics.txt"}
+IMAGE_DIRS = ("images_upright", "images/images_upright")
+MODEL_FILES = ("cameras", "images", "points3D")
+
+
+@dataclass(frozen=True)
+class Variant:
+    db_size: tuple[int, int]
+    query_size: tuple[int, int]
+    night_size: tuple[int, int]
+    num_db: int
+    num_sequence: int        # of the database images, how many are v1.1 "sequence" frames (.png)
+    num_day: int
+    num_night: int
+    num_points: int          # random surface points of the reference model
+    num_retrieved: int       # db images per query in the retrieval-style pairs file
+    seed: int = 0
+
+
+VARIANTS = {
+    # README / CLI default: 12 database images, 4 day + 4 night queries, 320x240 px
+    "default": Variant((320, 240), (320, 240), (317, 238), 12, 2, 4, 4, 4000, 4),
+    # tests: tiny images, few images
+    "small": Variant((160, 120), (160, 120), (158, 118), 6, 1, 2, 2, 1500, 3),
+}
+
+
+def dataset_dir(root: Path | None = None, variant: str = "default") -> Path:
+    root = default_root() if root is None else Path(root)
+    return root / ("mini_aachen" if variant == "default" else f"mini_aachen_{variant}")
+
+
+# ----------------------------------------------------------------------------- layout check
+def image_root(dataset: Path) -> Path:
+    """``images_upright/`` of the dataset (or ``images/images_upright/``)."""
+    for rel in IMAGE_DIRS:
+        if (Path(dataset) / rel).is_dir():
+            return Path(dataset) / rel
+    raise FileNotFoundError(
+        f"Aachen dataset {dataset}: missing image folder {Path(dataset) / IMAGE_DIRS[0]} "
+        f"(or {Path(dataset) / IMAGE_DIRS[1]}); unzip database_and_query_images.zip there")
+
+
+def check_layout(dataset: Path) -> dict:
+    """Check an Aachen v1.1 folder before any work; return its paths
+    ``{"images", "model", "queries": {"day", "night"}}``. Raises FileNotFoundError /
+    ValueError naming every missing or malformed file or folder."""
+    from ..utils.parsers import parse_image_list
+
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise FileNotFoundError(f"Aachen dataset folder does not exist: {dataset}")
+    problems = []
+    images = None
+    try:
+        images = image_root(dataset)
+    except FileNotFoundError as err:
+        problems.append(str(err).split(": ", 1)[1])
+    if images is not None:
+        for sub in ("db", "query"):
+            if not (images / sub).is_dir():
+                problems.append(f"missing folder {images / sub}")
+    model = dataset / MODEL_DIR
+    if not model.is_dir():
+        problems.append(f"missing reference model folder {model} (unzip aachen_v1_1.zip there)")
+    else:
+        for f in MODEL_FILES:
+            if not ((model / f"{f}.bin").is_file() or (model / f"{f}.txt").is_file()):
+                problems.append(f"missing model file {model / (f + '.bin')} (or .txt)")
+    queries = {k: dataset / v for k, v in QUERY_LISTS.items()}
+    for q in queries.values():
+        if not q.is_file():
+            problems.append(f"missing query list {q}")
+    if problems:
+        raise FileNotFoundError(f"Aachen dataset {dataset} is incomplete:\n  "
+                                + "\n  ".join(problems))
+    if all((model / f"{f}.bin").is_file() for f in MODEL_FILES):
+        counts = colmap_binary_counts(model)
+        for f in ("cameras", "images"):
+            if counts[f] == 0:
+                raise ValueError(f"Reference model file {model / (f + '.bin')} holds no {f}")
+    lists = {k: parse_image_list(p) for k, p in queries.items()}  # errors name file and line
+    missing = [n for lst in lists.values() for n, _ in lst if not (images / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} query image(s) of the query lists are missing in "
+                                f"{images}, e.g. " + ", ".join(missing[:5]))
+    return {"images": images, "model": model, "queries": queries}
+
+
+# ----------------------------------------------------------------------------- generator
+def _views(rng, n, angles_deg, radius, height, size, fov, prefix_fn, jitter=0.15):
+    from ..synthetic import View, intrinsics, look_at
+
+    views = []
+    for i in range(n):
+        a = np.deg2rad(angles_deg[i])
+        r = radius[0] + (radius[1] - radius[0]) * rng.random()
+        h = height[0] + (height[1] - height[0]) * rng.random()
+        c = np.array([r * np.sin(a), -r * np.cos(a), h]) + rng.normal(0, jitter, 3) * [1, 1, 0.3]
+        target = np.array([0.0, 0.0, 0.8]) + rng.normal(0, 0.6, 3) * [1, 1, 0.3]
+        R, t = look_at(c, target)
+        w, hgt = size
+        f_deg = fov[0] + (fov[1] - fov[0]) * rng.random()
+        views.append(View(prefix_fn(i), intrinsics(w, hgt, f_deg), w, hgt, R, t))
+    return views
+
+
+def _camera(view) -> dict:
+    K = view.K
+    return {"model": "SIMPLE_RADIAL", "width": view.width, "height": view.height,
+            "params": np.array([K[0, 0], K[0, 2], K[1, 2], 0.0])}
+
+
+def _camera_line(view) -> str:
+    c = _camera(view)
+    return " ".join([view.name, c["model"], str(c["width"]), str(c["height"])]
+                    + [f"{p:.6f}" for p in c["params"]])
+
+
+def build_views(variant: Variant):
+    """The mini dataset's scene and cameras: ``(scene, db_views, day_views, night_views)``
+    (:class:`casp_hloc.synthetic.View`, exact cam_from_world poses and COLMAP-convention K);
+    deterministic, so tests can rebuild exact ground truth (e.g. tracks) for a dataset."""
+    from ..synthetic import make_scene
+
+    rng = np.random.default_rng(variant.seed)
+    scene = make_scene(seed=variant.seed, num_boxes=5, room=7.0, wall_height=4.0)
+    n_db, n_seq = variant.num_db, variant.num_sequence
+
+    def db_name(i):
+        if i >= n_db - n_seq:
+            return f"sequences/nexus4_sequences/sequence_1/aachen_nexus4_seq1_{i:04d}.png"
+        return f"db/{1000 + 17 * i}.jpg"
+
+    db_angles = np.linspace(-80, 80, n_db)
+    db = _views(rng, n_db, db_angles, (5.2, 6.0), (1.5, 2.2), variant.db_size, (55, 65), db_name)
+    step = db_angles[1] - db_angles[0]
+    day_angles = rng.uniform(-70, 70, variant.num_day) + step / 2
+    night_angles = rng.uniform(-70, 70, variant.num_night) - step / 2
+    day = _views(rng, variant.num_day, day_angles, (4.5, 5.8), (1.4, 2.0), variant.query_size,
+                 (55, 65), lambda i: f"query/day/nexus5x/IMG_20161227_1602{10 + i:02d}.jpg")
+    night = _views(rng, variant.num_night, night_angles, (4.5, 5.8), (1.4, 2.0),
+                   variant.night_size, (58, 66),
+                   lambda i: f"query/night/nexus5x/IMG_20161227_1915{10 + i:02d}.jpg")
+    return scene, db, day, night
+
+
+def generate(out: Path, variant: Variant) -> dict:
+    """Write the mini Aachen dataset into ``out`` (see the module docstring); returns the
+    manifest extras."""
+    from ..synthetic import project
+
+    scene, db, day, night = build_views(variant)
+    n_db = len(db)
+    rng = np.random.default_rng(variant.seed + 1)  # photometric changes
+    images = out / IMAGE_DIRS[0]
+
+    # database images + reference model (poses, intrinsics, points for covisibility)
+    db_images = []
+    for v in db:
+        img, _ = scene.render_view(v)
+        write_image(images / v.name, img)
+        db_images.append(img)
+    tracks = scene.make_tracks(db, num_points=variant.num_points, seed=variant.seed,
+                               noise_px=0.3)
+    cameras, model_images = {}, []
+    for i, (v, kp, ids) in enumerate(zip(db, tracks.keypoints, tracks.point_ids)):
+        cameras[i + 1] = _camera(v)
+        model_images.append({"image_id": i + 1, "name": v.name, "camera_id": i + 1, "R": v.R,
+                             "t": v.t, "xys": kp, "point3D_ids": ids + 1})
+    obs: dict[int, list] = {}
+    for i, (v, kp, ids) in enumerate(zip(db, tracks.keypoints, tracks.point_ids)):
+        for k, pid in enumerate(ids):
+            obs.setdefault(int(pid), []).append((i, k))
+    points = []
+    for pid in sorted(obs):
+        track = obs[pid]
+        errs, rgb = [], []
+        for i, k in track:
+            xy = tracks.keypoints[i][k]
+            exact, _ = project(tracks.points3D[pid:pid + 1], db[i].K, db[i].R, db[i].t)
+            errs.append(float(np.linalg.norm(exact[0] - xy)))
+            x, y = np.clip(np.round(xy).astype(int), 0, [db[i].width - 1, db[i].height - 1])
+            rgb.append(db_images[i][y, x])
+        points.append({"point3D_id": pid + 1, "xyz": tracks.points3D[pid],
+                       "rgb": np.mean(rgb, 0).astype(np.uint8), "error": float(np.mean(errs)),
+                       "track": [(i + 1, k) for i, k in track]})
+    write_colmap_binary(out / MODEL_DIR, cameras, model_images, points)
+
+    # queries: images, intrinsics lists, ground truth, retrieval-style pairs
+    pairs, gt = [], {}
+    for group, views in (("day", day), ("night", night)):
+        for v in views:
+            img, depth = scene.render_view(v)
+            if group == "day":
+                img = photometric(img, rng, gain=rng.uniform(0.9, 1.1), gamma=rng.uniform(0.9, 1.1),
+                                  tint=rng.uniform(0.95, 1.05, 3), noise=1.5)
+            else:
+                img = photometric(img, rng, gain=0.4, gamma=1.7, tint=(1.15, 0.85, 0.55),
+                                  noise=5.0, blur=0.8)
+            write_image(images / v.name, img)
+            scores = overlap_scores(scene, v, depth, db)
+            order = [int(j) for j in np.argsort(-scores, kind="stable")]
+            top = order[:variant.num_retrieved - 1]
+            distractor = order[-1]
+            pairs += [f"{v.name} {db[j].name}" for j in top + [distractor]]
+        write_text(out / QUERY_LISTS[group], [_camera_line(v) for v in views])
+        write_text(out / "ground_truth" / f"poses_{group}.txt",
+                   pose_lines({v.name: (v.R, v.t) for v in views}))
+        gt[group] = f"ground_truth/poses_{group}.txt"
+    pairs_file = f"pairs/pairs-query-gt{variant.num_retrieved}.txt"
+    write_text(out / pairs_file, pairs)
+    return {"query_pairs": pairs_file, "ground_truth": gt,
+            "num_db": n_db, "num_queries": {"day": len(day), "night": len(night)},
+            "num_points3D": len(points)}
+
+
+def main(dataset_root: Path | None = None, variant: str = "default",
+         overwrite: bool = False) -> Path:
+    """Generate (or reuse) the embedded mini Aachen dataset; returns its folder."""
+    if variant not in VARIANTS:
+        raise ValueError(f"Unknown variant {variant!r}; choose from {list(VARIANTS)}")
+    identity = {"generator": "casp_hloc.datasets.aachen", "version": GENERATOR_VERSION,
+                "variant": variant, "params": asdict(VARIANTS[variant])}
+    return build_cached(dataset_dir(dataset_root, variant), identity,
+                        lambda out: generate(out, VARIANTS[variant]), overwrite=overwrite)
+
+
+def is_mini(dataset: Path) -> bool:
+    m = read_manifest(dataset)
+    return m is not None and m.get("generator") == "casp_hloc.datasets.aachen"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.datasets.aachen",
+                                     description="Generate the embedded mini Aachen-like dataset.")
+    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
+                        help="parent folder (default: <repo>/datasets or $CASP_HLOC_DATASETS)")
+    parser.add_argument("--variant", default="default", choices=list(VARIANTS),
+                        help="size of the dataset, default: %(default)s")
+    parser.add_argument("--overwrite", action="store_true", help="regenerate even if cached")
+    return parser
+
+
+if __name__ == "__main__":
+    print(main(**vars(build_parser().parse_args())))

@@ -1,0 +1,284 @@
+"""Localize InLoc queries: database keypoints lifted to 3D with the cutouts' scans, then PnP.
+
+    python -m casp_hloc.localize_inloc --dataset_dir datasets/inloc --retrieval pairs.txt \\
+        --features feats.h5 --matches matches.h5 --results poses.txt
+
+There is no SfM model. For each query (the keys of the retrieval/pairs file) and each
+retrieved cutout with at least ``skip_matches`` matches (read with
+:func:`casp_hloc.utils.h5.get_matches`, either stored order), the matched cutout keypoints are
+lifted to 3D by sampling the cutout's ``XYZcut`` (``<cutout>.mat``, scan frame) bilinearly,
+falling back to the nearest pixel where a bilinear neighbour has no depth (NaN), and
+moved to the floor frame with the scan's ``P_after_GICP``
+(``database/alignments/<floor>/transformations/<bldg>_trans_<scan>.txt``, lines 8-11). The
+2D-3D correspondences of all cutouts are concatenated and COLMAP's LO-RANSAC P3P +
+refinement estimates ``cam_from_world`` with InLoc's query intrinsics
+(:func:`casp_hloc.datasets.inloc.query_camera`: SIMPLE_PINHOLE, f = 28/36 * max(W, H),
+principal point (W/2, H/2)).
+
+Pixel convention: keypoints are hloc-convention pixels (centres at integers) both for the
+XYZcut lookup (row y, column x = pixel centre (x, y)) and for PnP, where
+:mod:`casp_hloc.colmap` applies COLMAP's +0.5 to match the COLMAP-convention principal point
+(hloc passes the raw keypoints with that principal point: a 0.5 px bias it does not have here).
+
+Outputs: ``results`` (``IMG_0731.JPG qw qx qy qz tx ty tz``, InLoc's submission format; failed
+queries are absent and listed), ``<results>_logs.pkl`` and ``<results>_summary.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import pickle
+import time
+from collections import Counter, OrderedDict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import colmap
+from .conf import merge, parse_overrides, to_json
+from .datasets.inloc import alignment_file, query_camera, read_alignment, read_xyzcut, scan_file
+from .utils import h5
+from .utils.image import read_image
+from .utils.parsers import parse_retrieval
+from .utils.poses import write_poses
+
+logger = logging.getLogger("casp_hloc")
+
+confs = {
+    "default": {
+        "ransac": {"max_error": 48.0, "min_inlier_ratio": 0.1},  # px at 4032x3024 (hloc's 48)
+        "refinement": {"refine_focal_length": False, "refine_extra_params": False},
+        "skip_matches": 20,       # ignore a cutout with fewer matches (hloc's notebook: 20)
+        "min_num_inliers": 10,    # accept a pose only with at least this many inliers
+        "focal_ratio": 28.0 / 36.0,  # f = focal_ratio * max(W, H) (InLoc's iPhone 7 convention)
+        "seed": 0,                # RANSAC seed (None = non-deterministic)
+    },
+}
+# the same procedure for small images (e.g. the embedded mini dataset, 400 px wide queries):
+# the RANSAC threshold scaled with the image size (48 px * 400 / 4032 ~ 5 px)
+confs["small_images"] = merge(confs["default"], {"ransac": {"max_error": 6.0}, "skip_matches": 10})
+
+STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
+            "too_few_inliers")
+
+
+def lift_keypoints(xyz: np.ndarray, keypoints: np.ndarray, image_size: tuple[int, int] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """3D points (N,3) and validity (N,) of hloc-convention keypoints (N,2) sampled from an
+    (H,W,3) ``XYZcut``: bilinear where all four neighbours have depth, else the nearest pixel;
+    keypoints are clamped to the pixel-centre range. If the image size (W, H) differs from the
+    scan's, keypoints are mapped with the resize rule (about pixel corners)."""
+    h, w = xyz.shape[:2]
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    if image_size is not None and tuple(image_size) != (w, h):
+        kp = (kp + 0.5) * np.array([w / image_size[0], h / image_size[1]]) - 0.5
+    x = np.clip(kp[:, 0], 0, w - 1)
+    y = np.clip(kp[:, 1], 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(np.floor(y).astype(np.int64), max(h - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    ax, ay = (x - x0)[:, None], (y - y0)[:, None]
+    bil = ((1 - ax) * (1 - ay) * xyz[y0, x0] + ax * (1 - ay) * xyz[y0, x1]
+           + (1 - ax) * ay * xyz[y1, x0] + ax * ay * xyz[y1, x1])
+    near = xyz[np.rint(y).astype(np.int64), np.rint(x).astype(np.int64)]
+    out = np.where(np.isfinite(bil).all(1, keepdims=True), bil, near)
+    valid = np.isfinite(out).all(1)
+    return out, valid
+
+
+class _ScanCache:
+    """Small LRU cache of XYZcut arrays and alignment transforms (cutouts recur across queries)."""
+
+    def __init__(self, dataset_dir: Path, size: int = 64):
+        self.dataset_dir, self.size = dataset_dir, size
+        self.scans: OrderedDict[str, np.ndarray] = OrderedDict()
+        self.alignments: dict[Path, np.ndarray] = {}
+
+    def xyz(self, cutout: str) -> np.ndarray:
+        if cutout in self.scans:
+            self.scans.move_to_end(cutout)
+            return self.scans[cutout]
+        arr = read_xyzcut(scan_file(self.dataset_dir, cutout))
+        self.scans[cutout] = arr
+        if len(self.scans) > self.size:
+            self.scans.popitem(last=False)
+        return arr
+
+    def alignment(self, cutout: str) -> np.ndarray:
+        path = alignment_file(self.dataset_dir, cutout)
+        if path not in self.alignments:
+            self.alignments[path] = read_alignment(path)
+        return self.alignments[path]
+
+
+def _image_size(ff, dataset_dir: Path, name: str) -> tuple[int, int]:
+    size = h5.read_image_size(ff, name)
+    if size is None:  # e.g. a features file written by hloc: read the image itself
+        img = read_image(dataset_dir / name, grayscale=True)
+        size = (img.shape[1], img.shape[0])
+    return size
+
+
+def correspondences(dataset_dir: Path, query: str, retrieved: list[str], ff, fm, cache: _ScanCache,
+                    skip_matches: int) -> dict:
+    """2D query keypoints (N,2) and floor-frame 3D points (N,3) over the retrieved cutouts, with
+    per-cutout counts (``{"p2d", "p3d", "db", "num_matches", "skipped"}``)."""
+    kpq = h5.read_keypoints(ff, query)
+    p2d, p3d, used, skipped = [], [], [], []
+    num_matches = 0
+    for r in retrieved:
+        try:
+            m, _ = h5.get_matches(fm, query, r)
+        except ValueError:
+            skipped.append((r, "not in the matches file"))
+            continue
+        if len(m) < max(1, skip_matches):
+            skipped.append((r, f"{len(m)} matches"))
+            continue
+        kpr = h5.read_keypoints(ff, r)
+        if m[:, 0].max() >= len(kpq) or m[:, 1].max() >= len(kpr):
+            raise ValueError(f"Matches ({query}, {r}) index keypoints beyond those of the features "
+                             "file: were they made with another features file?")
+        num_matches += len(m)
+        X, valid = lift_keypoints(cache.xyz(r), kpr[m[:, 1]], h5.read_image_size(ff, r))
+        P = cache.alignment(r)
+        X = X[valid] @ P[:3, :3].T + P[:3, 3]
+        p2d.append(kpq[m[valid, 0]])
+        p3d.append(X)
+        used.append((r, int(valid.sum()), len(m)))
+    cat = (lambda a, d: np.concatenate(a) if a else np.zeros((0, d)))
+    return {"p2d": cat(p2d, 2), "p3d": cat(p3d, 3), "db": used, "num_matches": num_matches,
+            "skipped": skipped}
+
+
+def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, results: Path,
+         conf: dict | None = None, skip_matches: int | None = None,
+         ransac_thresh: float | None = None, overwrite: bool = False) -> Path:
+    """Localize every query of ``retrieval`` (``query cutout`` lines, names relative to
+    ``dataset_dir``) and write the poses file ``results``; returns ``results``.
+
+    ``conf`` overrides ``confs["default"]``; ``skip_matches`` and ``ransac_thresh`` (px) override
+    the conf when given. A finished ``results`` made with the same conf and inputs is kept
+    (returned as is); one made with another conf raises unless ``overwrite``."""
+    conf = merge(confs["default"], conf or {})
+    if skip_matches is not None:
+        conf["skip_matches"] = int(skip_matches)
+    if ransac_thresh is not None:
+        conf["ransac"]["max_error"] = float(ransac_thresh)
+    dataset_dir, results = Path(dataset_dir), Path(results)
+    for p, what in ((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
+                    (features, "features file"), (matches, "matches file")):
+        if not Path(p).exists():
+            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    summary_path = Path(f"{results}_summary.json")
+    logs_path = Path(f"{results}_logs.pkl")
+    inputs = {"dataset_dir": str(dataset_dir), "retrieval": str(retrieval),
+              "features": str(features), "matches": str(matches)}
+    if summary_path.exists() and results.exists() and not overwrite:
+        old = json.loads(summary_path.read_text())
+        if old.get("conf") != json.loads(to_json(conf)):
+            raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
+                             "overwrite=True / --overwrite to replace it")
+        if old.get("inputs") == inputs:
+            logger.info("Localization already done in %s (same conf and inputs); skipping.",
+                        results)
+            return results
+    logger.info("InLoc localization conf: %s", to_json(conf))
+    t0 = time.perf_counter()
+    ret = parse_retrieval(retrieval)
+    if not ret:
+        raise ValueError(f"No queries in {retrieval}")
+    cache = _ScanCache(dataset_dir)
+    poses, logs = {}, {}
+    status_count: Counter = Counter()
+    with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
+        for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
+            log: dict = {"db": retrieved, "PnP_ret": None}
+            if not (q in ff and h5.KEYPOINTS in ff[q]):
+                status = "no_matches"
+                log["error"] = f"query has no keypoints in {features}"
+            else:
+                w, h = _image_size(ff, dataset_dir, q)
+                cam = query_camera(w, h)
+                cam["params"][0] = conf["focal_ratio"] * max(w, h)
+                corr = correspondences(dataset_dir, q, retrieved, ff, fm, cache,
+                                       conf["skip_matches"])
+                log.update({"camera": cam, "num_matches": corr["num_matches"],
+                            "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
+                            "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})
+                if corr["num_matches"] == 0:
+                    status = "no_matches"
+                elif len(corr["p2d"]) == 0:
+                    status = "no_3d_points"
+                else:
+                    pnp = colmap.estimate_absolute_pose(
+                        corr["p2d"], corr["p3d"], cam, max_error=conf["ransac"]["max_error"],
+                        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
+                        refine_focal_length=conf["refinement"]["refine_focal_length"],
+                        refine_extra_params=conf["refinement"]["refine_extra_params"])
+                    log["PnP_ret"] = pnp
+                    if pnp is None:
+                        status = "pnp_failed"
+                    elif pnp["num_inliers"] < conf["min_num_inliers"]:
+                        status = "too_few_inliers"
+                    else:
+                        status = "localized"
+                        poses[q] = (pnp["qvec"], pnp["t"])
+            log["status"] = status
+            status_count[status] += 1
+            logs[q] = log
+    n = len(ret)
+    failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
+    logger.info("Localized %d / %d queries (%.1f%%); failures: %s", len(poses), n,
+                100.0 * len(poses) / n,
+                {k: v for k, v in status_count.items() if k != "localized"} or "none")
+    write_poses(results, poses, prepend_camera_name=False)
+    tmp = logs_path.with_name(logs_path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
+    os.replace(tmp, logs_path)
+    summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
+               "num_localized": len(poses), "status_counts": {s: status_count[s] for s in STATUSES},
+               "failed": failed, "time_s": time.perf_counter() - t0}
+    tmp = summary_path.with_name(summary_path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, summary_path)
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.localize_inloc",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--dataset_dir", type=Path, required=True,
+                        help="InLoc root (query/, database/cutouts/, database/alignments/)")
+    parser.add_argument("--retrieval", type=Path, required=True,
+                        help="pairs file 'query cutout' (e.g. hloc's pairs-query-netvlad40.txt)")
+    parser.add_argument("--features", type=Path, required=True,
+                        help="features h5 (queries + cutouts)")
+    parser.add_argument("--matches", type=Path, required=True, help="query-cutout matches h5")
+    parser.add_argument("--results", type=Path, required=True, help="poses file to write")
+    parser.add_argument("--conf", default="default", choices=list(confs),
+                        help="preset, default: %(default)s")
+    parser.add_argument("--skip_matches", type=int, default=None,
+                        help="ignore cutouts with fewer matches (overrides the conf)")
+    parser.add_argument("--ransac_thresh", type=float, default=None,
+                        help="RANSAC max error in px (overrides the conf)")
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+    return parser
+
+
+def cli(argv=None) -> Path:
+    args = vars(build_parser().parse_args(argv))
+    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
+    out = main(conf=conf, **args)
+    s = json.loads(Path(f"{out}_summary.json").read_text())
+    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
+    return out
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,282 @@
+"""Aachen Day-Night v1.1 with CasP: covisibility pairs, matching, triangulation, localization.
+
+    python -m casp_hloc.pipelines.aachen          # embedded mini dataset, prints recall
+    python -m casp_hloc.pipelines.aachen --dataset datasets/aachen_v1.1 \\
+        --outputs outputs/aachen_v1.1 --query_pairs pairs/aachen_v1.1/pairs-query-netvlad50.txt
+
+Steps (each resumes: it is skipped, or only finishes the missing part, when its output exists
+with the same conf; another conf refuses unless --overwrite):
+
+1. ``check_dataset``: the layout (:func:`casp_hloc.datasets.aachen.check_layout`) and every image
+   named by the query lists and the query pairs file, before any matching;
+2. ``covisibility_pairs``: top-``num_covis`` covisible database pairs of the reference model
+   ``3D-models/aachen_v_1_1`` -> ``pairs-db-covis<num_covis>.txt``;
+3. ``match_database``: :mod:`casp_hloc.match_pairs` over those pairs (mapping mode, keypoints
+   merged per image) -> ``feats_<output>.h5``, ``<output>_pairs-db-covis<n>.h5``;
+4. ``triangulation``: :mod:`casp_hloc.triangulation` with the reference poses -> ``sfm_casp/``;
+5. ``match_queries``: :mod:`casp_hloc.match_pairs` over the retrieval pairs with the database
+   keypoints fixed (``features_ref``) and the query keypoints kept raw (no cap)
+   -> ``feats_<output>_query.h5``, ``<output>_<query pairs stem>.h5``;
+6. ``localization``: :mod:`casp_hloc.localize_sfm` for the day + night query lists -> the
+   submission file ``Aachen-v1.1_casp_hloc_<...>.txt`` (``basename qw qx qy qz tx ty tz``,
+   cam_from_world, as visuallocalization.net wants); failed queries are absent (no fallback);
+7. ``evaluate`` (only when ground truth is available, i.e. on the embedded mini dataset):
+   recall at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg) for day and night ->
+   ``eval.json``.
+
+Wall times of every step go to ``<outputs>/timings.json``; the resolved conf and inputs to
+``<outputs>/pipeline.json``. Keypoints in every file are hloc-convention pixels (centres at
+integers); see :mod:`casp_hloc.utils.pixels`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+from typing import Mapping
+
+from .. import localize_sfm, match_pairs, pairs_from_covisibility, triangulation
+from ..conf import merge, parse_overrides
+from ..datasets import aachen as aachen_ds
+from ..datasets.common import read_manifest
+from ..evaluate import THRESHOLDS, evaluate
+from ..utils.parsers import parse_image_list, parse_pairs
+from ..utils.poses import read_poses
+from .common import StepTimer, check_run_record, check_single_process, recall_table, write_json
+
+logger = logging.getLogger("casp_hloc")
+
+DEFAULT_OUTPUTS = Path("outputs/aachen")
+EVAL_THRESHOLDS = [[0.25, 2], [0.5, 5], [5, 10]]
+
+confs: dict[str, dict] = {
+    # the real dataset: match_pairs' casp_aachen preset (1024 px, 2x2-node cells, 8192 kps per
+    # database image), hloc's triangulation defaults, PnP with hloc's 12 px threshold
+    "casp_aachen": {
+        "matcher": match_pairs.confs["casp_aachen"],
+        "triangulation": triangulation.confs["default"],
+        "localization": localize_sfm.confs["aachen"],
+        "num_covis": 20,
+    },
+}
+# the embedded mini dataset (320x240 images): one keypoint per lattice node, thresholds scaled
+# to the small images, fewer covisible pairs (12 database images)
+confs["casp_aachen_mini"] = merge(confs["casp_aachen"], {
+    "matcher": {"output": "matches-casp_aachen_mini", "model": {"resize_max": 640},
+                "merge": {"cell_size": 1, "max_error": 1.0}, "max_kps": None},
+    "localization": {"ransac": {"max_error": 6.0}},
+    "num_covis": 4,
+})
+
+
+def resolve_conf(conf: str | Mapping | None, mini: bool) -> tuple[str, dict]:
+    """(preset name, resolved conf): a preset name, a full conf dict, or None (the mini preset
+    on the embedded dataset, ``casp_aachen`` otherwise)."""
+    if conf is None:
+        conf = "casp_aachen_mini" if mini else "casp_aachen"
+    if isinstance(conf, str):
+        if conf not in confs:
+            raise ValueError(f"Unknown Aachen pipeline conf {conf!r}; choose from {list(confs)}")
+        return conf, merge(confs[conf], {})
+    return "custom", merge(confs["casp_aachen"], conf)
+
+
+def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
+                 ) -> dict[str, Path]:
+    """Every file the pipeline writes, from the resolved conf (stable across runs)."""
+    outputs = Path(outputs)
+    out = conf["matcher"]["output"]
+    loc_tag = Path(query_pairs).stem.replace("pairs-query-", "")
+    tag = out.replace("matches-", "")
+    sfm_pairs = outputs / f"pairs-db-covis{num_covis}.txt"
+    return {
+        "sfm_pairs": sfm_pairs,
+        "features": outputs / f"feats_{out}.h5",
+        "sfm_matches": outputs / f"{out}_{sfm_pairs.stem}.h5",
+        "sfm": outputs / "sfm_casp",
+        "query_features": outputs / f"feats_{out}_query.h5",
+        "loc_matches": outputs / f"{out}_{Path(query_pairs).stem}.h5",
+        "results": outputs / f"Aachen-v1.1_casp_hloc_{tag}_{loc_tag}.txt",
+        "eval": outputs / "eval.json",
+        "timings": outputs / "timings.json",
+        "record": outputs / "pipeline.json",
+    }
+
+
+def _resolve_dataset(dataset, dataset_root, variant, timer: StepTimer) -> tuple[Path, dict | None]:
+    if dataset is None:
+        with timer.step("dataset"):
+            dataset = aachen_ds.main(dataset_root=dataset_root, variant=variant)
+    dataset = Path(dataset)
+    manifest = read_manifest(dataset) if dataset.is_dir() else None
+    if manifest is not None and manifest.get("generator") != "casp_hloc.datasets.aachen":
+        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an Aachen one")
+    return dataset, manifest
+
+
+def _check_inputs(dataset: Path, query_pairs: Path) -> tuple[dict, list]:
+    layout = aachen_ds.check_layout(dataset)
+    if not Path(query_pairs).is_file():
+        raise FileNotFoundError(f"Query pairs file does not exist: {query_pairs}")
+    pairs = parse_pairs(query_pairs)
+    names = sorted({n for p in pairs for n in p})
+    missing = [n for n in names if not (layout["images"] / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} image(s) named in {query_pairs} are missing in "
+                                f"{layout['images']}, e.g. " + ", ".join(missing[:5]))
+    queries = []
+    for group in ("day", "night"):
+        queries += parse_image_list(layout["queries"][group])
+    return layout, queries
+
+
+def _evaluate(dataset: Path, manifest: dict, results: Path, path: Path) -> dict:
+    groups, details = {}, {}
+    poses = read_poses(results)  # basenames, like the ground truth
+    for group in ("day", "night"):
+        gt = read_poses(dataset / manifest["ground_truth"][group])
+        report = evaluate({k: v for k, v in poses.items() if k in gt}, gt, "aachen")
+        groups[group] = report["recall"]
+        details[group] = {k: report[k] for k in ("num_queries", "num_localized", "missing",
+                                                   "median_rotation_deg", "median_translation_m")}
+        details[group]["errors_deg_m"] = {k: list(v) for k, v in report["errors"].items()}
+    write_json(path, {"thresholds": EVAL_THRESHOLDS, **groups})
+    write_json(path.with_name("eval_details.json"), details)
+    return groups
+
+
+def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis: int | None = None,
+         query_pairs: Path | None = None, conf: str | Mapping | None = None,
+         weights: str | None = None, overwrite: bool = False, dataset_root: Path | None = None,
+         variant: str = "default") -> Path:
+    """Run the Aachen v1.1 pipeline and return the submission (poses) file.
+
+    Args:
+        outputs: output folder (created).
+        dataset: Aachen v1.1 root (see :mod:`casp_hloc.datasets.aachen`); None = the embedded
+            mini dataset, generated on first use under ``dataset_root`` (``variant``).
+        num_covis: covisible database images per image (default: the conf's, 20 / mini 4).
+        query_pairs: retrieval pairs ``query db`` (e.g. hloc's pairs-query-netvlad50.txt);
+            required for a real dataset, the mini dataset ships its own.
+        conf: preset name of :data:`confs` or a conf dict (overrides of ``casp_aachen``);
+            None = ``casp_aachen_mini`` on the mini dataset, ``casp_aachen`` otherwise.
+        weights: CasP weights (None = shipped default; a path, a name, or "random" for tests).
+        overwrite: redo every step (outputs made with another conf are otherwise refused).
+    """
+    check_single_process("pipelines/aachen/README.md")
+    outputs = Path(outputs)
+    outputs.mkdir(parents=True, exist_ok=True)
+    timer = StepTimer(outputs / "timings.json")
+    dataset, manifest = _resolve_dataset(dataset, dataset_root, variant, timer)
+    name, conf = resolve_conf(conf, manifest is not None)
+    num_covis = int(conf["num_covis"] if num_covis is None else num_covis)
+    if num_covis < 1:
+        raise ValueError(f"num_covis must be >= 1, got {num_covis}")
+    conf["num_covis"] = num_covis
+    if query_pairs is None:
+        if manifest is None:
+            raise ValueError("--query_pairs is required for a real Aachen dataset: pass a "
+                             "retrieval pairs file such as hloc's "
+                             "pairs/aachen_v1.1/pairs-query-netvlad50.txt")
+        query_pairs = dataset / manifest["query_pairs"]
+    query_pairs = Path(query_pairs)
+    paths = output_paths(outputs, conf, num_covis, query_pairs)
+
+    with timer.step("check_dataset"):
+        layout, queries = _check_inputs(dataset, query_pairs)
+    check_run_record(paths["record"], {"conf": conf, "preset": name, "dataset": str(dataset),
+                                       "query_pairs": str(query_pairs), "weights": weights},
+                     overwrite)
+    logger.info("Aachen pipeline (conf %s) on %s -> %s", name, dataset, outputs)
+
+    if paths["sfm_pairs"].exists() and not overwrite:
+        timer.skip("covisibility_pairs")
+    else:
+        with timer.step("covisibility_pairs"):
+            pairs_from_covisibility.main(model=layout["model"], output=paths["sfm_pairs"],
+                                         num_matched=num_covis)
+    with timer.step("match_database"):
+        match_pairs.main(conf=conf["matcher"], pairs=paths["sfm_pairs"], image_dir=layout["images"],
+                         features=paths["features"], matches=paths["sfm_matches"],
+                         overwrite=overwrite, weights=weights)
+    with timer.step("triangulation"):
+        triangulation.main(sfm_dir=paths["sfm"], reference_model=layout["model"],
+                           image_dir=layout["images"], pairs=paths["sfm_pairs"],
+                           features=paths["features"], matches=paths["sfm_matches"],
+                           conf=conf["triangulation"], overwrite=overwrite)
+    with timer.step("match_queries"):
+        match_pairs.main(conf=conf["matcher"], pairs=query_pairs, image_dir=layout["images"],
+                         features=paths["query_features"], matches=paths["loc_matches"],
+                         features_ref=paths["features"], max_kps=0, overwrite=overwrite,
+                         weights=weights)
+    with timer.step("localization"):
+        localize_sfm.main(reference_sfm=paths["sfm"], queries=queries, retrieval=query_pairs,
+                          features=paths["query_features"], matches=paths["loc_matches"],
+                          results=paths["results"], conf=conf["localization"],
+                          overwrite=overwrite)
+    logger.info("Submission file (visuallocalization.net, Aachen Day-Night v1.1): %s",
+                paths["results"])
+    if manifest is not None and manifest.get("ground_truth"):
+        with timer.step("evaluate"):
+            groups = _evaluate(dataset, manifest, paths["results"], paths["eval"])
+        logger.info("Recall on %s:\n%s", dataset.name, recall_table(groups, THRESHOLDS["aachen"]))
+    timer.write()
+    return paths["results"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m casp_hloc.pipelines.aachen", description=__doc__.split("\n")[0],
+        epilog="Trailing key=value arguments override the conf, e.g. matcher.model.threshold=0.3 "
+               "matcher.batch_size=8 localization.ransac.max_error=12. Without --dataset the "
+               "embedded mini dataset is used (generated on first use) and recall is printed.")
+    parser.add_argument("--outputs", type=Path, default=DEFAULT_OUTPUTS,
+                        help="output folder, default: %(default)s")
+    parser.add_argument("--dataset", type=Path, default=None,
+                        help="Aachen v1.1 root (images_upright/, 3D-models/aachen_v_1_1/, "
+                             "queries/); default: the embedded mini dataset")
+    parser.add_argument("--num_covis", type=int, default=None,
+                        help="covisible database pairs per image "
+                             "(default: the conf's, 20; mini: 4)")
+    parser.add_argument("--query_pairs", type=Path, default=None,
+                        help="retrieval pairs 'query db', e.g. hloc's pairs-query-netvlad50.txt "
+                             "(required with --dataset)")
+    parser.add_argument("--conf", default=None, choices=list(confs),
+                        help="preset (default: casp_aachen_mini on the mini dataset, "
+                             "else casp_aachen)")
+    parser.add_argument("--weights", default=None,
+                        help="CasP weights: path or name (default: the shipped casp_hloc_lite)")
+    parser.add_argument("--overwrite", action="store_true", help="redo every step")
+    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
+                        help="where the embedded dataset is cached (default: <repo>/datasets)")
+    parser.add_argument("--variant", default="default", choices=list(aachen_ds.VARIANTS),
+                        help="size of the embedded dataset, default: %(default)s")
+    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+    return parser
+
+
+def cli(argv=None) -> Path:
+    args = vars(build_parser().parse_args(argv))
+    overrides = parse_overrides(args.pop("overrides"))
+    if overrides:
+        mini = args["dataset"] is None or aachen_ds.is_mini(args["dataset"])
+        _, base = resolve_conf(args["conf"], mini)
+        args["conf"] = merge(base, overrides)
+    results = main(**args)
+    outputs = Path(args["outputs"])
+    print(f"Submission file: {results}")
+    if (outputs / "eval.json").exists():
+        ev = json.loads((outputs / "eval.json").read_text())
+        print("Recall (fraction of queries within (m, deg)):")
+        print(recall_table({g: ev[g] for g in ("day", "night")}, THRESHOLDS["aachen"]))
+    timings = Path(outputs / "timings.json")
+    if timings.exists():
+        print("Wall time per step (s): " + ", ".join(
+            f"{k} {v:.1f}" for k, v in json.loads(timings.read_text()).items()
+            if isinstance(v, (int, float))))
+    return results
+
+
+if __name__ == "__main__":
+    cli()

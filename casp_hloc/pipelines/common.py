@@ -1,0 +1,94 @@
+"""Helpers shared by the benchmark pipelines: per-step wall times, the run record that makes a
+resumed run refuse another conf, and JSON outputs written atomically."""
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+from ..conf import fingerprint, to_json
+
+logger = logging.getLogger("casp_hloc")
+
+
+def write_json(path: Path, data: Any) -> Path:
+    """Write ``data`` as JSON through a temporary file + ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+class StepTimer:
+    """Times the pipeline's steps (wall seconds) and rewrites ``path`` after each one, so an
+    interrupted run still leaves the times of the finished steps."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.times: dict[str, float] = {}
+        self.skipped: list[str] = []
+        self._t0 = time.perf_counter()
+
+    @contextlib.contextmanager
+    def step(self, name: str) -> Iterator[None]:
+        logger.info("== step %s ==", name)
+        t0 = time.perf_counter()
+        yield
+        self.times[name] = round(time.perf_counter() - t0, 3)
+        logger.info("== step %s done in %.1f s ==", name, self.times[name])
+        self.write()
+
+    def skip(self, name: str) -> None:
+        """Record a step skipped because its output exists (0 s)."""
+        self.times[name] = 0.0
+        self.skipped.append(name)
+        logger.info("== step %s: output exists, skipped ==", name)
+        self.write()
+
+    def write(self) -> Path:
+        data = {**self.times, "total": round(time.perf_counter() - self._t0, 3)}
+        if self.skipped:
+            data["skipped_steps"] = list(self.skipped)
+        return write_json(self.path, data)
+
+
+def check_single_process(readme: str) -> None:
+    """The pipelines run in one process; under ``torchrun`` (WORLD_SIZE > 1) they refuse, since
+    only :mod:`casp_hloc.match_pairs` shards its work (run its steps with torchrun first, then
+    the pipeline, which finds the pairs matched)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:
+        raise RuntimeError(f"The pipelines are not launched with torchrun (WORLD_SIZE={world}). "
+                           "Run the matching steps with `torchrun -m casp_hloc.match_pairs ...` "
+                           f"writing the same files, then the pipeline in one process ({readme}, "
+                           "'Several GPUs').")
+
+
+def check_run_record(path: Path, record: Mapping, overwrite: bool) -> None:
+    """Write the run record (resolved conf + inputs) or, if one exists, refuse to continue a run
+    made with another conf unless ``overwrite`` (the finished steps are never mixed)."""
+    path = Path(path)
+    new = json.loads(to_json(record))
+    if path.exists() and not overwrite:
+        old = json.loads(path.read_text())
+        if fingerprint(old) != fingerprint(new):
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+            raise ValueError(f"{path.parent} holds a run made with another conf or inputs (differs "
+                             f"in {diff}; see {path}). Pass --overwrite to redo it, or use another "
+                             "--outputs folder.")
+    write_json(path, new)
+
+
+def recall_table(groups: Mapping[str, list[float]], thresholds) -> str:
+    """A small text table: one row per query group, recall in percent per threshold."""
+    head = "".join(f"{f'{t:g}m,{r:g}deg':>14}" for t, r in thresholds)
+    rows = [f"{'':8}{head}"]
+    for g, vals in groups.items():
+        rows.append(f"{g:8}" + "".join(f"{100 * v:>13.1f}%" for v in vals))
+    return "\n".join(rows)
