@@ -1,0 +1,146 @@
+"""Homography evaluation on the ``pairs.tsv`` layout (e.g. ``homography_cmp_homogr``, ``homography_evd``).
+
+``DIR/pairs.tsv``: tab-separated ``name img0 img1 ...`` (lines starting with ``#`` are comments);
+``DIR/<name>/<img0>``, ``DIR/<name>/<img1>`` and ``DIR/<name>/H_0to1.txt`` (3x3, p1 ~ H @ p0, pixel
+coordinates of the stored images, centres at integers). For each method (CasP and the OpenCV SIFT
+baseline, same run) the homography is estimated with ``cv2.findHomography`` (RANSAC) from the
+matches in original pixels; the error is the mean distance of the four image-0 corners mapped by
+the estimate and by the ground truth (infinite on failure); AUC@3/5/10 px summarise it.
+
+    python -m casp_hloc.eval.homography --data DIR [--weights W] [--resize_max 640] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..utils.image import read_image
+from .common import CaspEval, SiftMatcher, auc, format_table, timed_match
+
+logger = logging.getLogger("casp_hloc")
+
+THRESHOLDS = (3, 5, 10)
+
+
+def read_pairs(data: Path) -> list[dict]:
+    """Parse ``data/pairs.tsv`` -> list of {name, img0, img1, H (3, 3)}; errors name file and line."""
+    path = Path(data) / "pairs.tsv"
+    if not path.exists():
+        raise FileNotFoundError(f"No pairs.tsv in {data}")
+    pairs = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        cols = line.split("\t") if "\t" in line else line.split()
+        if len(cols) < 3:
+            raise ValueError(f"{path}:{n}: expected 'name img0 img1 ...', got {line!r}")
+        name, i0, i1 = cols[:3]
+        hp = Path(data) / name / "H_0to1.txt"
+        if not hp.exists():
+            raise FileNotFoundError(f"{path}:{n}: missing ground truth {hp}")
+        H = np.loadtxt(hp, dtype=np.float64)
+        if H.shape != (3, 3):
+            raise ValueError(f"{hp}: expected a 3x3 matrix, got shape {H.shape}")
+        pairs.append({"name": name, "img0": Path(data) / name / i0, "img1": Path(data) / name / i1, "H": H})
+    return pairs
+
+
+def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, w: int, h: int) -> float:
+    """Mean distance (px) of the 4 image-0 corners (pixel centres) mapped by H_est vs H_gt."""
+    if H_est is None:
+        return float("inf")
+    c = np.array([[0, 0, 1], [w - 1, 0, 1], [w - 1, h - 1, 1], [0, h - 1, 1]], np.float64)
+    a, b = c @ H_est.T, c @ H_gt.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1)
+    return float(d.mean()) if np.isfinite(d).all() else float("inf")
+
+
+def estimate(kp0: np.ndarray, kp1: np.ndarray, thresh: float) -> tuple[np.ndarray | None, int]:
+    if len(kp0) < 4:
+        return None, 0
+    H, mask = cv2.findHomography(kp0.astype(np.float64), kp1.astype(np.float64), cv2.RANSAC, thresh,
+                                 maxIters=10000, confidence=0.9999)
+    if H is None:
+        return None, 0
+    return H, int(mask.sum())
+
+
+def main(data: Path, weights: str | None = None, resize_max: int = 640, json_path: Path | None = None,
+         max_pairs: int | None = None, ransac_thresh: float = 3.0, threshold: float | None = None,
+         model: str | None = None, sift: bool = True, device: str | None = None) -> dict:
+    """Evaluate CasP (and SIFT) on ``data``; returns {"methods": {name: summary}, "pairs": [...]}
+    and writes it to ``json_path`` if given."""
+    pairs = read_pairs(Path(data))[:max_pairs]
+    methods = [CaspEval(weights, resize_max, threshold=threshold, model=model, device=device)]
+    if sift:
+        methods.append(SiftMatcher())
+    per_pair = []
+    for p in tqdm(pairs, desc="homography", mininterval=5.0):
+        im0, im1 = read_image(p["img0"], grayscale=True), read_image(p["img1"], grayscale=True)
+        rec = {"name": p["name"]}
+        for m in methods:
+            out, dt = timed_match(m, im0, im1)
+            H, n_in = estimate(out["keypoints0"], out["keypoints1"], ransac_thresh)
+            err = corner_error(H, p["H"], im0.shape[1], im0.shape[0])
+            rec[m.name] = {"error": err, "matches": int(len(out["keypoints0"])), "inliers": n_in, "time": dt}
+        per_pair.append(rec)
+        logger.debug("%s %s", p["name"], rec)
+    summary = {}
+    for m in methods:
+        errs = [r[m.name]["error"] for r in per_pair]
+        a = auc(errs, THRESHOLDS)
+        summary[m.name] = {
+            **{f"auc@{t}": 100 * v for t, v in zip(THRESHOLDS, a)},
+            "mean_error_finite": float(np.mean([e for e in errs if np.isfinite(e)])) if any(np.isfinite(errs)) else None,
+            "failures": int(sum(not np.isfinite(e) for e in errs)),
+            "matches": float(np.mean([r[m.name]["matches"] for r in per_pair])) if per_pair else 0.0,
+            "inliers": float(np.mean([r[m.name]["inliers"] for r in per_pair])) if per_pair else 0.0,
+            "time": float(np.mean([r[m.name]["time"] for r in per_pair])) if per_pair else 0.0,
+            "fingerprint": m.fingerprint,
+        }
+    result = {"data": str(data), "n_pairs": len(per_pair), "resize_max": resize_max, "weights": weights,
+              "ransac_thresh": ransac_thresh, "methods": summary, "pairs": per_pair}
+    if json_path is not None:
+        json_path = Path(json_path)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_path.with_name(json_path.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=2, default=lambda x: None if x != x else str(x)))
+        os.replace(tmp, json_path)
+    return result
+
+
+def table(result: dict) -> str:
+    rows = [{"method": k, **v} for k, v in result["methods"].items()]
+    cols = [("method", "method", "{}"), ("auc@3", "AUC@3", "{:.1f}"), ("auc@5", "AUC@5", "{:.1f}"),
+            ("auc@10", "AUC@10", "{:.1f}"), ("mean_error_finite", "mean err (px, finite)", "{:.2f}"),
+            ("failures", "fail", "{}"), ("matches", "matches", "{:.0f}"), ("inliers", "inliers", "{:.0f}"),
+            ("time", "s/pair", "{:.3f}")]
+    return f"{result['data']} ({result['n_pairs']} pairs)\n" + format_table(rows, cols)
+
+
+def cli(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m casp_hloc.eval.homography", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--weights", default=None, help="path / weights-table name / 'random'; default: shipped")
+    p.add_argument("--resize_max", type=int, default=640)
+    p.add_argument("--json", dest="json_path", type=Path, default=None)
+    p.add_argument("--max_pairs", type=int, default=None)
+    p.add_argument("--ransac_thresh", type=float, default=3.0)
+    p.add_argument("--threshold", type=float, default=None, help="CasP coarse threshold (default: matcher's)")
+    p.add_argument("--model", default=None, help="casp_lite | casp_full (default: matcher's)")
+    p.add_argument("--no_sift", dest="sift", action="store_false")
+    p.add_argument("--device", default=None)
+    args = p.parse_args(argv)
+    print(table(main(**vars(args))))
+
+
+if __name__ == "__main__":
+    cli()

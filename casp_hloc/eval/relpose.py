@@ -1,0 +1,164 @@
+"""Relative-pose evaluation on SuperGlue-format pairs (``pairs_with_gt.txt`` + ``images/``).
+
+Each line: ``name0 name1 rot0 rot1 K0(9) K1(9) T_0to1(16)`` with K for the stored image size and
+X1 = R X0 + t. Matches (original pixels, centres at integers) are normalised with K, the essential
+matrix is estimated with RANSAC (``ransac_thresh`` px divided by the mean focal length) and
+decomposed with ``cv2.recoverPose``; the pose error is max(rotation error, translation-direction
+error) in degrees (180 on failure), summarised by AUC@5/10/20. SIFT runs in the same loop.
+
+    python -m casp_hloc.eval.relpose --data DIR [--weights W] [--resize_max 640] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from ..utils.image import read_image
+from .common import CaspEval, SiftMatcher, auc, format_table, timed_match
+
+logger = logging.getLogger("casp_hloc")
+
+THRESHOLDS = (5, 10, 20)
+
+
+def read_pairs(data: Path, pairs_file: str = "pairs_with_gt.txt") -> list[dict]:
+    path = Path(data) / pairs_file
+    if not path.exists():
+        raise FileNotFoundError(f"No {pairs_file} in {data}")
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        c = line.split()
+        if len(c) != 38:
+            raise ValueError(f"{path}:{n}: expected 38 columns (name0 name1 rot0 rot1 K0 K1 T), got {len(c)}")
+        if int(c[2]) or int(c[3]):
+            raise ValueError(f"{path}:{n}: EXIF rotations {c[2]},{c[3]} are not supported (expected 0 0)")
+        v = np.array(c[4:], np.float64)
+        img_dir = Path(data) / "images"
+        out.append({"name0": c[0], "name1": c[1], "img0": img_dir / c[0], "img1": img_dir / c[1],
+                    "K0": v[:9].reshape(3, 3), "K1": v[9:18].reshape(3, 3), "T": v[18:].reshape(4, 4)})
+    return out
+
+
+def angle_error_mat(R1: np.ndarray, R2: np.ndarray) -> float:
+    cos = (np.trace(R1.T @ R2) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def angle_error_vec(v1: np.ndarray, v2: np.ndarray) -> float:
+    n = np.linalg.norm(v1) * np.linalg.norm(v2)
+    if n == 0:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0))))
+
+
+def estimate_pose(kp0, kp1, K0, K1, thresh: float = 0.5, conf: float = 0.99999):
+    """(R, t, n_inliers) from pixel matches, or None with fewer than 5 matches / no solution."""
+    if len(kp0) < 5:
+        return None
+    f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    n0 = (kp0 - K0[[0, 1], [2, 2]][None]) / K0[[0, 1], [0, 1]][None]
+    n1 = (kp1 - K1[[0, 1], [2, 2]][None]) / K1[[0, 1], [0, 1]][None]
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=thresh / f, prob=conf, method=cv2.RANSAC)
+    except cv2.error as err:  # degenerate samples can make OpenCV's 5-point solver assert
+        logger.debug("findEssentialMat failed (%d matches): %s", len(kp0), err)
+        return None
+    if E is None:
+        return None
+    best = None
+    for e in np.split(E, len(E) // 3):
+        n, R, t, _ = cv2.recoverPose(e, n0, n1, np.eye(3), 1e9, mask=mask.copy())
+        if best is None or n > best[2]:
+            best = (R, t[:, 0], int(n))
+    return best
+
+
+def pose_error(T: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
+    err_t = angle_error_vec(t, T[:3, 3])
+    err_t = min(err_t, 180 - err_t)  # the essential matrix fixes t only up to sign
+    return angle_error_mat(R, T[:3, :3]), err_t
+
+
+def main(data: Path, weights: str | None = None, resize_max: int = 640, json_path: Path | None = None,
+         max_pairs: int | None = None, ransac_thresh: float = 0.5, threshold: float | None = None,
+         model: str | None = None, sift: bool = True, device: str | None = None) -> dict:
+    """Evaluate CasP (and SIFT) relative pose; returns the results dict (also written to ``json_path``)."""
+    pairs = read_pairs(Path(data))[:max_pairs]
+    methods = [CaspEval(weights, resize_max, threshold=threshold, model=model, device=device)]
+    if sift:
+        methods.append(SiftMatcher())
+    per_pair = []
+    for p in tqdm(pairs, desc="relpose", mininterval=5.0):
+        im0, im1 = read_image(p["img0"], grayscale=True), read_image(p["img1"], grayscale=True)
+        rec = {"name0": p["name0"], "name1": p["name1"]}
+        for m in methods:
+            out, dt = timed_match(m, im0, im1)
+            est = estimate_pose(out["keypoints0"].astype(np.float64), out["keypoints1"].astype(np.float64),
+                                p["K0"], p["K1"], ransac_thresh)
+            if est is None:
+                err_r = err_t = 180.0
+                n_in = 0
+            else:
+                err_r, err_t = pose_error(p["T"], est[0], est[1])
+                n_in = est[2]
+            rec[m.name] = {"err_R": err_r, "err_t": err_t, "error": max(err_r, err_t),
+                           "matches": int(len(out["keypoints0"])), "inliers": n_in, "time": dt}
+        per_pair.append(rec)
+    summary = {}
+    for m in methods:
+        errs = [r[m.name]["error"] for r in per_pair]
+        a = auc(errs, THRESHOLDS)
+        summary[m.name] = {
+            **{f"auc@{t}": 100 * v for t, v in zip(THRESHOLDS, a)},
+            "median_error": float(np.median(errs)) if errs else None,
+            "matches": float(np.mean([r[m.name]["matches"] for r in per_pair])) if per_pair else 0.0,
+            "inliers": float(np.mean([r[m.name]["inliers"] for r in per_pair])) if per_pair else 0.0,
+            "time": float(np.mean([r[m.name]["time"] for r in per_pair])) if per_pair else 0.0,
+            "fingerprint": m.fingerprint,
+        }
+    result = {"data": str(data), "n_pairs": len(per_pair), "resize_max": resize_max, "weights": weights,
+              "ransac_thresh": ransac_thresh, "methods": summary, "pairs": per_pair}
+    if json_path is not None:
+        json_path = Path(json_path)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_path.with_name(json_path.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=2))
+        os.replace(tmp, json_path)
+    return result
+
+
+def table(result: dict) -> str:
+    rows = [{"method": k, **v} for k, v in result["methods"].items()]
+    cols = [("method", "method", "{}"), ("auc@5", "AUC@5", "{:.1f}"), ("auc@10", "AUC@10", "{:.1f}"),
+            ("auc@20", "AUC@20", "{:.1f}"), ("median_error", "median err (deg)", "{:.1f}"),
+            ("matches", "matches", "{:.0f}"), ("inliers", "inliers", "{:.0f}"), ("time", "s/pair", "{:.3f}")]
+    return f"{result['data']} ({result['n_pairs']} pairs)\n" + format_table(rows, cols)
+
+
+def cli(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m casp_hloc.eval.relpose", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--weights", default=None, help="path / weights-table name / 'random'; default: shipped")
+    p.add_argument("--resize_max", type=int, default=640)
+    p.add_argument("--json", dest="json_path", type=Path, default=None)
+    p.add_argument("--max_pairs", type=int, default=None)
+    p.add_argument("--ransac_thresh", type=float, default=0.5, help="pixels (divided by the mean focal)")
+    p.add_argument("--threshold", type=float, default=None, help="CasP coarse threshold (default: matcher's)")
+    p.add_argument("--model", default=None)
+    p.add_argument("--no_sift", dest="sift", action="store_false")
+    p.add_argument("--device", default=None)
+    args = p.parse_args(argv)
+    print(table(main(**vars(args))))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,97 @@
+"""All pairs of a set of images (or every query x every reference) -> an hloc pairs file.
+
+    python -m casp_hloc.pairs_from_exhaustive --image_dir images/ --output pairs.txt
+    python -m casp_hloc.pairs_from_exhaustive --image_list q.txt --ref_dir db/ --output p.txt
+
+Image names are POSIX paths relative to the image root (the root itself is not written).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+
+from .utils import h5
+from .utils.parsers import parse_image_list
+
+logger = logging.getLogger("casp_hloc")
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+
+
+def list_images(image_dir: Path) -> list[str]:
+    """Sorted relative POSIX names of the image files below ``image_dir`` (recursive)."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
+    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
+                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
+    if not names:
+        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
+    return names
+
+
+def _collect(image_list, image_dir, features, what: str) -> list[str] | None:
+    given = [x is not None for x in (image_list, image_dir, features)]
+    if sum(given) > 1:
+        flags = ("image_list", "image_dir", "features") if what == "image" else (
+            "ref_list", "ref_dir", "ref_features")
+        raise ValueError("Give at most one of " + ", ".join("--" + f for f in flags))
+    if image_list is not None:
+        if isinstance(image_list, (str, Path)):
+            return parse_image_list(image_list, with_intrinsics=False)
+        names = [str(n) for n in image_list]
+        if not names:
+            raise ValueError(f"The {what} image list is empty")
+        return names
+    if image_dir is not None:
+        return list_images(image_dir)
+    if features is not None:
+        names = h5.list_h5_names(features)
+        if not names:
+            raise ValueError(f"No images in features file {features}")
+        return names
+    return None
+
+
+def main(output: Path, image_list: Path | list[str] | None = None, image_dir: Path | None = None,
+         features: Path | None = None, ref_list: Path | list[str] | None = None,
+         ref_dir: Path | None = None, ref_features: Path | None = None) -> Path:
+    """Write every unordered pair of the images (``i < j`` in list order), or, when references
+    are given, every (query, reference) pair with the query first. Returns ``output``."""
+    output = Path(output)
+    names_q = _collect(image_list, image_dir, features, "image")
+    if names_q is None:
+        raise ValueError("Provide the images: --image_list, --image_dir or --features")
+    names_ref = _collect(ref_list, ref_dir, ref_features, "ref")
+    if len(set(names_q)) != len(names_q):
+        raise ValueError("The image list contains duplicate names")
+    if names_ref is None:
+        pairs = [(names_q[i], names_q[j]) for i in range(len(names_q))
+                 for j in range(i + 1, len(names_q))]
+    else:
+        pairs = [(q, r) for q in names_q for r in names_ref if q != r]
+    logger.info("Found %d pairs.", len(pairs))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(output.name + ".tmp")
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    os.replace(tmp, output)
+    return output
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m casp_hloc.pairs_from_exhaustive",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--output", type=Path, required=True, help="pairs file to write")
+    parser.add_argument("--image_list", type=Path, help="text file, one image name per line")
+    parser.add_argument("--image_dir", type=Path, help="take all images below this directory")
+    parser.add_argument("--features", type=Path, help="take the images of this features h5")
+    parser.add_argument("--ref_list", type=Path, help="reference images (query x reference mode)")
+    parser.add_argument("--ref_dir", type=Path, help="reference images below this directory")
+    parser.add_argument("--ref_features", type=Path, help="reference images of this features h5")
+    return parser
+
+
+if __name__ == "__main__":
+    main(**vars(build_parser().parse_args()))

@@ -1,0 +1,118 @@
+"""Ground truth for CasP training from a sample's warp (homography or depth).
+
+Grid conventions (network-input pixels, pixel centres at integers, as in the model): 1/8 token
+``i = r * w8 + c`` is centred on pixel ``(8c, 8r)``; 1/16 token ``k = R * w16 + C`` contains the 1/8
+tokens ``(2R + dy, 2C + dx)``; the fine 8x8 grid of a coarse point ``p`` is ``p + g`` with
+``g = (a % 8 - 3.5, a // 8 - 3.5)`` for row-major index ``a``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .data import warp_points
+
+FINE_GRID = np.stack(np.meshgrid(np.arange(8) - 3.5, np.arange(8) - 3.5, indexing="xy"), -1).reshape(64, 2)
+
+
+def token_centres(h8: int, w8: int) -> np.ndarray:
+    """(h8*w8, 2) pixel centres (x, y) of the 1/8 tokens in row-major order."""
+    ys, xs = np.mgrid[0:h8, 0:w8]
+    return np.stack([xs.ravel() * 8.0, ys.ravel() * 8.0], 1)
+
+
+def coarse_matches(sample: dict, h8: int, w8: int) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one 1/8 ground truth: token i of image 0 -> token j of image 1 that contains the
+    warped centre of i, kept only if the centre of j warps back into token i (mutual check, which
+    also makes the matches one-to-one). Returns ``(i, j)`` int64 arrays."""
+    c = token_centres(h8, w8)
+    q, ok = warp_points(sample, c)
+    jx, jy = np.round(q[:, 0] / 8).astype(np.int64), np.round(q[:, 1] / 8).astype(np.int64)
+    ok &= (jx >= 0) & (jx < w8) & (jy >= 0) & (jy < h8)
+    i = np.nonzero(ok)[0]
+    j = jy[ok] * w8 + jx[ok]
+    if len(i):
+        back, ok_b = warp_points(sample, c[j], inverse=True)
+        bx, by = np.round(back[:, 0] / 8).astype(np.int64), np.round(back[:, 1] / 8).astype(np.int64)
+        keep = ok_b & (bx == i % w8) & (by == i // w8)
+        i, j = i[keep], j[keep]
+    return i.astype(np.int64), j.astype(np.int64)
+
+
+def to_16(idx: np.ndarray, w8: int) -> np.ndarray:
+    """1/8 token index -> index of the 1/16 token containing it (max-pooling of the 1/8 GT)."""
+    return (idx // w8 // 2) * (w8 // 2) + (idx % w8) // 2
+
+
+def _prior(src16: np.ndarray, dst16: np.ndarray, n16: int) -> np.ndarray:
+    """For each 1/16 source token the destination 1/16 token with the most 1/8 matches, or -1."""
+    out = np.full(n16, -1, np.int64)
+    if len(src16) == 0:
+        return out
+    pairs, counts = np.unique(np.stack([src16, dst16], 1), axis=0, return_counts=True)
+    order = np.lexsort((-counts, pairs[:, 0]))  # by source, most matches first
+    pairs = pairs[order]
+    first = np.ones(len(pairs), bool)
+    first[1:] = pairs[1:, 0] != pairs[:-1, 0]
+    out[pairs[first, 0]] = pairs[first, 1]
+    return out
+
+
+def fine_targets(sample: dict, i: np.ndarray, j: np.ndarray, w8: int) -> tuple[np.ndarray, np.ndarray]:
+    """For each coarse match and each of the 64 image-0 fine grid positions: the ground-truth
+    image-1 pixel (warp, (M, 64, 2)) and the image-1 grid index containing it ((M, 64), -1 when
+    the warp is invalid or falls outside the 8x8 window)."""
+    m = len(i)
+    if m == 0:
+        return np.zeros((0, 64, 2), np.float32), np.zeros((0, 64), np.int64)
+    c0 = np.stack([(i % w8) * 8.0, (i // w8) * 8.0], 1)
+    c1 = np.stack([(j % w8) * 8.0, (j // w8) * 8.0], 1)
+    p0 = (c0[:, None] + FINE_GRID[None]).reshape(-1, 2)
+    q, ok = warp_points(sample, p0)
+    q, ok = q.reshape(m, 64, 2), ok.reshape(m, 64)
+    d = q - c1[:, None]
+    g = np.floor(d + 4.0).astype(np.int64)  # cell of grid offset g-3.5 covers [g-4, g-3)
+    ok &= (g >= 0).all(-1) & (g < 8).all(-1)
+    target = np.where(ok, g[..., 1] * 8 + g[..., 0], -1)
+    return q.astype(np.float32), target.astype(np.int64)
+
+
+def build(samples: list[dict], size: tuple[int, int], max_fine: int | None = 256,
+          rng: np.random.Generator | None = None) -> dict:
+    """Batch supervision for ``samples`` of network size ``size = (W, H)``.
+
+    Returns tensors: ``spv_prior0to1/1to0`` (N, L16) int64, ``spv_coarse_indices`` (3, M) int64
+    (at most ``max_fine`` GT matches per pair, random subset, sorted by (b, i)), ``gt8`` / ``gt16``
+    (3, K) int64 (b, i, j) of all GT matches at 1/8 and the one-to-many pairs at 1/16,
+    ``fine_warp`` (M, 64, 2) float32 and ``fine_target`` (M, 64) int64 for the fine stage.
+    """
+    W, H = size
+    h8, w8 = H // 8, W // 8
+    n16 = (h8 // 2) * (w8 // 2)
+    rng = rng or np.random.default_rng(0)
+    pri01, pri10, g8, g16, sel, warps, targets = [], [], [], [], [], [], []
+    for b, s in enumerate(samples):
+        i, j = coarse_matches(s, h8, w8)
+        i16, j16 = to_16(i, w8), to_16(j, w8)
+        pri01.append(_prior(i16, j16, n16))
+        pri10.append(_prior(j16, i16, n16))
+        bb = np.full(len(i), b, np.int64)
+        g8.append(np.stack([bb, i, j]))
+        u = np.unique(np.stack([i16, j16], 1), axis=0).reshape(-1, 2)
+        g16.append(np.stack([np.full(len(u), b, np.int64), u[:, 0], u[:, 1]]))
+        pick = np.arange(len(i))
+        if max_fine is not None and len(i) > max_fine:
+            pick = np.sort(rng.choice(len(i), max_fine, replace=False))
+        sel.append(np.stack([bb[pick], i[pick], j[pick]]))
+        q, t = fine_targets(s, i[pick], j[pick], w8)
+        warps.append(q)
+        targets.append(t)
+    return {
+        "spv_prior0to1": torch.from_numpy(np.stack(pri01)),
+        "spv_prior1to0": torch.from_numpy(np.stack(pri10)),
+        "spv_coarse_indices": torch.from_numpy(np.concatenate(sel, 1)),
+        "gt8": torch.from_numpy(np.concatenate(g8, 1)),
+        "gt16": torch.from_numpy(np.concatenate(g16, 1)),
+        "fine_warp": torch.from_numpy(np.concatenate(warps, 0)),
+        "fine_target": torch.from_numpy(np.concatenate(targets, 0)),
+    }

@@ -1,0 +1,285 @@
+"""CasP training loop: AdamW, warm-up + cosine LR, fixed seeds, resumable checkpoints.
+
+The data order is a pure function of ``(seed, step)``, so a run resumed from a checkpoint (model,
+optimizer, step and RNG states) continues exactly as the uninterrupted run would have.
+Checkpoints are written atomically (tmp + ``os.replace``); ``time_budget`` stops cleanly and saves.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import random
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..conf import fingerprint, merge
+from . import supervision
+from .data import HomographyPairs, MegaDepthPairs, SyntheticScenePairs, collate, homography_defaults
+from .losses import casp_loss, loss_defaults
+
+logger = logging.getLogger("casp_hloc")
+
+default_conf = {
+    "model": "casp_lite",
+    "model_overrides": {},  # passed to casp_config(...) overrides (tests: tiny models)
+    "dataset": "homography",  # "homography" | "megadepth" | "synthetic"
+    "homography": dict(homography_defaults),
+    "megadepth": {"size": (320, 256), "min_overlap": 0.1, "max_overlap": 0.7, "max_pairs_per_scene": None},
+    "synthetic": {"size": (256, 192), "num_scenes": 8, "views_per_scene": 16},
+    "pairs_per_photo": 1000,  # virtual dataset length = photos * this (homography)
+    "batch_size": 1,
+    "lr": 3e-4,  # batch 1: 1e-3 was measured to diverge in the first 100 steps
+    "min_lr_ratio": 0.05,
+    "warmup_steps": 200,
+    "max_steps": 20000,  # also the cosine horizon
+    "weight_decay": 0.05,
+    "grad_clip": 1.0,
+    "max_fine": 128,  # GT coarse matches per pair sent to the fine stage
+    "loss": dict(loss_defaults),
+    "seed": 0,
+    "amp": "bf16",  # CUDA only: "bf16" | "fp16" | None
+    "log_every": 10,
+    "checkpoint_every_s": 600.0,
+    "checkpoint_every_steps": None,
+}
+
+confs = {
+    # lite model on synthetic homographies of photos, sized for ~1.5 CPU cores
+    "lite_homography_cpu": {"model": "casp_lite", "batch_size": 1,
+                            "homography": {"size": (256, 256)}, "lr": 3e-4, "warmup_steps": 200,
+                            "max_steps": 5000},
+    # same data, bigger crops and batches for one GPU
+    "lite_homography_gpu": {"model": "casp_lite", "batch_size": 8,
+                            "homography": {"size": (480, 480)}, "lr": 1e-3, "warmup_steps": 300,
+                            "max_steps": 20000, "max_fine": 512, "checkpoint_every_s": 120.0},
+    "lite_megadepth": {"model": "casp_lite", "dataset": "megadepth", "batch_size": 2, "lr": 5e-4,
+                       "max_steps": 100000, "max_fine": 256},
+}
+
+
+def lr_at(step: int, conf: dict) -> float:
+    """Linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``max_steps``."""
+    base, warm, total = conf["lr"], max(1, conf["warmup_steps"]), max(1, conf["max_steps"])
+    if step < warm:
+        return base * (step + 1) / warm
+    t = min(1.0, (step - warm) / max(1, total - warm))
+    lo = base * conf["min_lr_ratio"]
+    return lo + 0.5 * (base - lo) * (1 + math.cos(math.pi * t))
+
+
+def build_model(conf: dict):
+    from ..models.casp import CasP, casp_config
+
+    cfg = casp_config(conf["model"], **conf["model_overrides"]) if conf["model_overrides"] else casp_config(conf["model"])
+    return CasP(cfg)
+
+
+def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None):
+    if conf["dataset"] == "homography":
+        files = HomographyPairs(data_dir, conf["homography"]).files
+        return HomographyPairs(data_dir, conf["homography"], length=len(files) * conf["pairs_per_photo"])
+    if conf["dataset"] == "megadepth":
+        if scene_info_dir is None:
+            raise ValueError("dataset 'megadepth' needs scene_info_dir (LoFTR-style scene-info .npz folder)")
+        m = conf["megadepth"]
+        return MegaDepthPairs(data_dir, scene_info_dir, size=m["size"], min_overlap=m["min_overlap"],
+                              max_overlap=m["max_overlap"], max_pairs_per_scene=m["max_pairs_per_scene"],
+                              seed=conf["seed"])
+    if conf["dataset"] == "synthetic":
+        return SyntheticScenePairs(seed=conf["seed"], **conf["synthetic"])
+    raise ValueError(f"Unknown dataset '{conf['dataset']}' (homography | megadepth | synthetic)")
+
+
+def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
+    """Dataset indices of batch ``step``: epochs of seeded permutations, a pure function of step."""
+    out = []
+    for k in range(step * batch_size, (step + 1) * batch_size):
+        epoch, pos = divmod(k, n)
+        perm = np.random.default_rng([seed, epoch]).permutation(n)
+        out.append(int(perm[pos]))
+    return out
+
+
+def _set_seeds(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def fp16_state_dict(model: torch.nn.Module) -> dict:
+    return {k: (v.half() if v.is_floating_point() else v).cpu().clone() for k, v in model.state_dict().items()}
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def export(checkpoint: Path, output: Path) -> Path:
+    """Write the fp16 model state_dict of a training checkpoint (``last.pt``) to ``output``."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if "model" not in ckpt:
+        raise ValueError(f"{checkpoint} is not a casp_hloc training checkpoint (no 'model' entry)")
+    sd = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    _atomic_save(sd, output)
+    logger.info("Exported step %d (%s) to %s (%.1f MB)", ckpt["step"], ckpt["conf"]["model"], output,
+                output.stat().st_size / 2**20)
+    return output
+
+
+def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None = None,
+         time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
+         overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
+         export_path: Path | None = None) -> Path:
+    """Train (or resume) a CasP model; returns the path of the last checkpoint (``run_dir/last.pt``).
+
+    ``time_budget`` (seconds of this call) stops cleanly at the deadline and saves; ``max_steps``
+    overrides the conf's step count; ``export_path`` writes the fp16 state_dict at the end.
+    """
+    conf = merge(default_conf, conf)
+    if max_steps is not None:
+        conf["max_steps"] = int(max_steps)
+    start_time = time.time()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / "last.pt"
+    conf_path = run_dir / "conf.json"
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
+    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+    _set_seeds(conf["seed"])
+    model = build_model(conf).to(dev)
+    opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
+    step = 0
+    if ckpt_path.exists() and not (resume or overwrite):
+        raise FileExistsError(f"{ckpt_path} exists: pass resume=True (--resume) or overwrite=True (--overwrite)")
+    if resume and not ckpt_path.exists():
+        logger.warning("resume=True but %s does not exist: starting from scratch", ckpt_path)
+    if ckpt_path.exists() and resume:
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        try:  # keys added to the defaults since the checkpoint was written take their defaults
+            old = merge(default_conf, ckpt["conf"])
+        except ValueError:
+            old = dict(ckpt["conf"])
+        old = {k: v for k, v in old.items() if k != "max_steps"}
+        new = {k: v for k, v in conf.items() if k != "max_steps"}
+        if fingerprint(old) != fingerprint(new) and not overwrite:
+            raise ValueError(f"{ckpt_path} was trained with another conf (fingerprint {fingerprint(old)} != "
+                             f"{fingerprint(new)}); pass overwrite=True to continue anyway")
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step = int(ckpt["step"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        np.random.set_state(ckpt["rng"]["numpy"])
+        random.setstate(ckpt["rng"]["python"])
+        logger.info("Resumed %s at step %d", ckpt_path, step)
+    conf_path.write_text(json.dumps(conf, indent=2, default=str))
+
+    dataset = build_dataset(conf, Path(data_dir), scene_info_dir)
+    logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
+                len(dataset), dev, conf["batch_size"], step, conf["max_steps"])
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(conf["amp"]) if dev.type == "cuda" else None
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+
+    def save() -> None:
+        _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "conf": conf,
+                      "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                              "python": random.getstate()}}, ckpt_path)
+        _atomic_save(fp16_state_dict(model), run_dir / "latest_fp16.pth")
+        logger.info("Saved checkpoint at step %d to %s", step, ckpt_path)
+
+    from tqdm import tqdm
+
+    log_f = open(run_dir / "log.jsonl", "a")
+    last_ckpt_time, last_ckpt_step = time.time(), step
+    acc: dict[str, list[float]] = {}
+    stopped_by_budget = False
+    model.train()
+    stop = {"signal": None}
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():  # SIGTERM: finish the step, save, exit
+        old_handler = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
+    pbar = tqdm(total=conf["max_steps"], initial=step, desc="train", mininterval=5.0)
+    try:
+        while step < conf["max_steps"]:
+            if stop["signal"] is not None:
+                logger.warning("SIGTERM received: stopping at step %d", step)
+                break
+            if time_budget is not None and time.time() - start_time > time_budget:
+                stopped_by_budget = True
+                logger.info("Time budget of %.0f s reached at step %d", time_budget, step)
+                break
+            t0 = time.time()
+            idx = batch_indices(step, len(dataset), conf["batch_size"], conf["seed"])
+            batch = collate([dataset[i] for i in idx])
+            spv = supervision.build(batch["samples"], dataset.size, conf["max_fine"],
+                                    np.random.default_rng([conf["seed"], step]))
+            data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
+                    "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
+                    "spv_coarse_indices": spv["spv_coarse_indices"].to(dev)}
+            lr = lr_at(step, conf)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                out = model(data)
+            loss, logs = casp_loss(out, spv, conf["loss"])
+            opt.zero_grad(set_to_none=True)
+            if not torch.isfinite(loss):
+                logger.warning("Non-finite loss at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
+            else:
+                if scaler is not None:
+                    scaler.scale(loss).backward()
+                    scaler.unscale_(opt)
+                else:
+                    loss.backward()
+                gn = torch.nn.utils.clip_grad_norm_(model.parameters(), conf["grad_clip"])
+                logs["grad_norm"] = float(gn)
+                if scaler is not None:
+                    scaler.step(opt)
+                    scaler.update()
+                else:
+                    opt.step()
+            step += 1
+            pbar.update(1)
+            logs["time"] = time.time() - t0
+            for k, v in logs.items():
+                acc.setdefault(k, []).append(v)
+            if step % conf["log_every"] == 0 or step == conf["max_steps"]:
+                rec = {"step": step, "lr": lr, "elapsed": round(time.time() - start_time, 1)}
+                rec.update({k: round(float(np.mean(v)), 5) for k, v in acc.items()})
+                log_f.write(json.dumps(rec) + "\n")
+                log_f.flush()
+                pbar.set_postfix(loss=rec["loss"], l8=rec["l8"], acc8=rec.get("acc8", 0.0))
+                logger.debug("step %d %s", step, rec)
+                acc = {}
+            due_t = time.time() - last_ckpt_time > conf["checkpoint_every_s"]
+            due_s = conf["checkpoint_every_steps"] and step - last_ckpt_step >= conf["checkpoint_every_steps"]
+            if due_t or due_s:
+                save()
+                last_ckpt_time, last_ckpt_step = time.time(), step
+    except KeyboardInterrupt:
+        logger.warning("Interrupted at step %d: saving before exiting", step)
+        save()
+        raise
+    finally:
+        pbar.close()
+        log_f.close()
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+    save()
+    if export_path is not None:
+        export(ckpt_path, Path(export_path))
+    if not stopped_by_budget:
+        logger.info("Finished %d steps", step)
+    return ckpt_path

@@ -1,0 +1,267 @@
+"""THE module that owns the hloc h5 layout (features and matches files), both directions.
+
+Every coordinate stored in or returned from these files is in hloc's convention: original image
+resolution, pixel centres at integer coordinates (see :mod:`casp_hloc.utils.pixels`).
+
+Features file: one group per image, keyed by its POSIX path relative to the image root (``/``
+makes nested groups), with ``keypoints`` (K, 2) float32, ``scores`` (K,) float32 and
+``image_size`` (2,) int64 = (width, height). hloc's own files are read too (float16 keypoints,
+``score`` instead of ``scores``, no ``image_size``).
+
+Matches file: one group per pair, key :func:`names_to_pair` (``a-b.jpg/c.jpg``: a nested group per
+first image), with ``matches0`` (K0,) int32 over ALL keypoints of the first image (-1 =
+unmatched) and ``matching_scores0`` (K0,) float32 (gzip-compressed when long; every HDF5 reader
+decompresses transparently). hloc's files are read too (int16 ``matches0``,
+float16 scores, old flat ``a_b`` keys, pairs stored in the reverse order).
+
+Every function accepts either a path (the file is opened and closed) or an open ``h5py.File``
+(used as is, so a stage can keep one handle open, which is much faster with many groups).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import h5py
+import numpy as np
+
+PathOrFile = "str | Path | h5py.File"
+
+KEYPOINTS = "keypoints"
+SCORES = "scores"
+IMAGE_SIZE = "image_size"
+MATCHES0 = "matches0"
+MATCHING_SCORES0 = "matching_scores0"
+_COMPRESS_MIN = 256  # matches0 at least this long are stored gzip-compressed
+_PROVENANCE_ATTR = "casp_hloc"  # root attribute: JSON with the conf/weights fingerprint
+
+
+@contextlib.contextmanager
+def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
+    """Open ``path_or_file`` (``libver="latest"``) or pass an already open file through."""
+    if isinstance(path_or_file, (h5py.File, h5py.Group)):
+        yield path_or_file
+        return
+    path = Path(path_or_file)
+    if mode == "r" and not path.exists():
+        raise FileNotFoundError(f"h5 file does not exist: {path}")
+    try:
+        handle = h5py.File(str(path), mode, libver="latest")
+    except OSError as err:
+        raise OSError(f"Cannot open h5 file {path} (mode {mode!r}): {err}") from err
+    try:
+        yield handle
+    finally:
+        handle.close()
+
+
+def _file_name(hfile) -> str:
+    return getattr(hfile, "filename", str(hfile))
+
+
+# ------------------------------------------------------------------------------------ pair keys
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's pair key: both names with ``/`` flattened to ``-``, joined by ``separator``."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def names_to_pair_old(name0: str, name1: str) -> str:
+    """hloc's old (flat) pair key, read but never written."""
+    return names_to_pair(name0, name1, separator="_")
+
+
+def _has_pair_group(hfile: h5py.File, key: str) -> bool:
+    # A pair exists when its group holds matches0 (a bare parent group of a nested key does not count
+    # as a pair; raw casp_hloc groups never live in a matches file).
+    try:
+        obj = hfile.get(key)
+    except (KeyError, ValueError):
+        return False
+    return isinstance(obj, h5py.Group) and MATCHES0 in obj
+
+
+def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
+    """Key of pair (name0, name1) and whether it is stored reversed, searching like hloc.
+
+    Order: new key (0, 1), new key (1, 0), old key (0, 1), old key (1, 0).
+    Raises ValueError naming the pair and the file when absent.
+    """
+    candidates = (
+        (names_to_pair(name0, name1), False),
+        (names_to_pair(name1, name0), True),
+        (names_to_pair_old(name0, name1), False),
+        (names_to_pair_old(name1, name0), True),
+    )
+    for key, reverse in candidates:
+        if _has_pair_group(hfile, key):
+            return key, reverse
+    raise ValueError(
+        f"Could not find pair {(name0, name1)} in {_file_name(hfile)} under any of the keys "
+        f"{[k for k, _ in candidates]}. Maybe you matched with a different list of pairs?"
+    )
+
+
+def list_h5_names(path) -> list[str]:
+    """Sorted names of the parents of every dataset (image names or pair keys), as hloc."""
+    names: set[str] = set()
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            names.add(name.rsplit("/", 1)[0] if "/" in name else "")
+
+    with open_h5(path) as hfile:
+        hfile.visititems(visit)
+    names.discard("")
+    return sorted(names)
+
+
+# ------------------------------------------------------------------------------------ features
+def _replace_group(hfile: h5py.File, name: str) -> h5py.Group:
+    if name in hfile:
+        del hfile[name]
+    return hfile.create_group(name)
+
+
+def write_features(path, name: str, keypoints: np.ndarray, scores: np.ndarray,
+                   image_size: tuple[int, int], uncertainty: float | None = None) -> None:
+    """Write (overwrite) the group of image ``name``.
+
+    ``keypoints`` (K, 2) are x, y in original-image pixels with pixel centres at integers (hloc);
+    stored float32. ``scores`` (K,) float32. ``image_size`` = (width, height).
+    """
+    keypoints = np.asarray(keypoints)
+    scores = np.asarray(scores)
+    if keypoints.ndim != 2 or keypoints.shape[1] != 2:
+        raise ValueError(f"keypoints of {name!r} must be (K, 2), got {keypoints.shape=}")
+    if scores.shape != (len(keypoints),):
+        raise ValueError(f"scores of {name!r} must be ({len(keypoints)},), got {scores.shape=}")
+    if not np.all(np.isfinite(keypoints)):
+        raise ValueError(f"keypoints of {name!r} contain NaN or inf")
+    size = np.asarray(image_size, dtype=np.int64).reshape(-1)
+    if size.shape != (2,) or np.any(size <= 0):
+        raise ValueError(f"image_size of {name!r} must be (width, height) > 0, got {image_size}")
+    with open_h5(path, "a") as hfile:
+        group = _replace_group(hfile, name)
+        dset = group.create_dataset(KEYPOINTS, data=keypoints.astype(np.float32, copy=False))
+        if uncertainty is not None:
+            dset.attrs["uncertainty"] = float(uncertainty)
+        group.create_dataset(SCORES, data=scores.astype(np.float32, copy=False))
+        group.create_dataset(IMAGE_SIZE, data=size)
+
+
+def has_keypoints(path, name: str) -> bool:
+    with open_h5(path) as hfile:
+        obj = hfile.get(name)
+        return isinstance(obj, h5py.Group) and KEYPOINTS in obj
+
+
+def read_keypoints(path, name: str) -> np.ndarray:
+    """(K, 2) float32 keypoints of ``name`` (hloc convention; float16 files are upcast)."""
+    with open_h5(path) as hfile:
+        obj = hfile.get(name)
+        if not isinstance(obj, h5py.Group) or KEYPOINTS not in obj:
+            raise KeyError(f"No keypoints for image {name!r} in {_file_name(hfile)}")
+        kpts = obj[KEYPOINTS][()]
+    if kpts.ndim != 2 or kpts.shape[1] != 2:
+        kpts = kpts.reshape(-1, 2)
+    return kpts.astype(np.float32, copy=False)
+
+
+def read_scores(path, name: str) -> np.ndarray | None:
+    """(K,) float32 keypoint scores (``scores`` or hloc match_dense's ``score``), None if absent."""
+    with open_h5(path) as hfile:
+        group = hfile[name]
+        for key in (SCORES, "score"):
+            if key in group:
+                return group[key][()].astype(np.float32, copy=False)
+    return None
+
+
+def read_image_size(path, name: str) -> tuple[int, int] | None:
+    """(width, height) stored for ``name``, or None when the file has no ``image_size``."""
+    with open_h5(path) as hfile:
+        group = hfile.get(name)
+        if not isinstance(group, h5py.Group) or IMAGE_SIZE not in group:
+            return None
+        w, h = (int(v) for v in np.asarray(group[IMAGE_SIZE][()]).reshape(-1)[:2])
+    return w, h
+
+
+# ------------------------------------------------------------------------------------ matches
+def write_matches(path, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray,
+                  num_keypoints1: int | None = None) -> None:
+    """Write (overwrite) pair (name0, name1) under the new-format key.
+
+    ``matches0`` (K0,) must cover every keypoint of ``name0`` (-1 = unmatched); stored int32.
+    ``scores0`` (K0,) stored float32. ``num_keypoints1`` (optional) validates the indices.
+    """
+    matches0 = np.asarray(matches0)
+    scores0 = np.asarray(scores0)
+    pair = (name0, name1)
+    if matches0.ndim != 1 or scores0.shape != matches0.shape:
+        raise ValueError(f"matches0/scores0 of {pair} must be (K0,), got {matches0.shape=} "
+                         f"{scores0.shape=}")
+    if not np.issubdtype(matches0.dtype, np.integer):
+        raise TypeError(f"matches0 of {pair} must be integers, got {matches0.dtype}")
+    if matches0.size and (matches0.min() < -1 or (
+            num_keypoints1 is not None and matches0.max() >= num_keypoints1)):
+        raise ValueError(f"matches0 of {pair} holds indices outside [-1, {num_keypoints1})")
+    valid = matches0[matches0 > -1]
+    if len(np.unique(valid)) != len(valid):
+        raise ValueError(f"matches0 of {pair} is not one-to-one")
+    key = names_to_pair(name0, name1)
+    # Semi-dense matches0 are mostly -1: gzip (a filter every HDF5 build reads) + shuffle make
+    # them ~8x smaller at ~0.6 ms per pair.
+    filters = {"compression": "gzip", "compression_opts": 1, "shuffle": True} \
+        if matches0.size >= _COMPRESS_MIN else {}
+    with open_h5(path, "a") as hfile:
+        group = _replace_group(hfile, key)
+        group.create_dataset(MATCHES0, data=matches0.astype(np.int32, copy=False), **filters)
+        group.create_dataset(MATCHING_SCORES0, data=scores0.astype(np.float32, copy=False),
+                             **filters)
+
+
+def get_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) int64 [index in name0, index in name1] and (M,) float32 scores, either stored order."""
+    with open_h5(path) as hfile:
+        key, reverse = find_pair(hfile, name0, name1)
+        group = hfile[key]
+        matches0 = group[MATCHES0][()]
+        scores0 = group[MATCHING_SCORES0][()] if MATCHING_SCORES0 in group else None
+    idx = np.flatnonzero(matches0 != -1)
+    matches = np.stack([idx, matches0[idx]], -1).astype(np.int64)
+    scores = (np.ones(len(idx), np.float32) if scores0 is None
+              else scores0[idx].astype(np.float32))
+    if reverse:
+        matches = np.ascontiguousarray(matches[:, ::-1])
+    return matches, scores
+
+
+def has_pair(path, name0: str, name1: str) -> bool:
+    """True when the pair is stored in either order / key format."""
+    with open_h5(path) as hfile:
+        try:
+            find_pair(hfile, name0, name1)
+        except ValueError:
+            return False
+    return True
+
+
+# ------------------------------------------------------------------------------------ provenance
+def write_provenance(path, info: Mapping) -> None:
+    """Record how a file was made (conf, weights fingerprint, ...) as JSON in a root attribute."""
+    with open_h5(path, "a") as hfile:
+        hfile.attrs[_PROVENANCE_ATTR] = json.dumps(dict(info), sort_keys=True, default=str)
+
+
+def read_provenance(path) -> dict | None:
+    """The dict stored by :func:`write_provenance`, or None (e.g. a file written by hloc)."""
+    with open_h5(path) as hfile:
+        raw = hfile.attrs.get(_PROVENANCE_ATTR)
+    if raw is None:
+        return None
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    return json.loads(raw)

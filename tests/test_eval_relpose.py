@@ -1,0 +1,67 @@
+"""Relative-pose evaluation tool: pose estimation on exact synthetic data and the CLI loop."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from casp_hloc.eval import relpose
+
+from test_train_data import texture
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "relpose_scannet_superglue_samples"
+K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+
+
+def test_pose_from_exact_correspondences():
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-2, -2, 4], [2, 2, 8], (200, 3))
+    R = Rotation.from_euler("xyz", [3, -10, 5], degrees=True).as_matrix()
+    t = np.array([0.6, 0.1, -0.2])
+    x0 = X @ K.T
+    x1 = (X @ R.T + t) @ K.T
+    kp0, kp1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    est = relpose.estimate_pose(kp0, kp1, K, K)
+    err_r, err_t = relpose.pose_error(T, est[0], est[1])
+    assert err_r < 0.1 and err_t < 0.5 and est[2] > 190
+    # the inverse pose is far off (the convention X1 = R X0 + t matters)
+    err_r_inv, _ = relpose.pose_error(np.linalg.inv(T), est[0], est[1])
+    assert err_r_inv > 15
+    assert relpose.estimate_pose(kp0[:4], kp1[:4], K, K) is None
+
+
+def test_relpose_main_and_bad_input(tmp_path):
+    d = tmp_path / "data"
+    (d / "images").mkdir(parents=True)
+    img = texture(240, 320, 4)
+    cv2.imwrite(str(d / "images" / "a.png"), img)
+    cv2.imwrite(str(d / "images" / "b.png"), np.roll(img, 12, axis=1))
+    T = np.eye(4)
+    T[0, 3] = 1.0
+    row = ["a.png", "b.png", "0", "0", *map(str, K.ravel()), *map(str, K.ravel()), *map(str, T.ravel())]
+    (d / "pairs_with_gt.txt").write_text(" ".join(row) + "\n")
+    res = relpose.main(d, weights="random", threshold=0.0, resize_max=192, json_path=tmp_path / "r.json")
+    assert res["n_pairs"] == 1 and set(res["methods"]) == {"casp", "sift"}
+    rec = res["pairs"][0]
+    for m in ("casp", "sift"):
+        assert 0 <= rec[m]["error"] <= 180 and rec[m]["matches"] >= 0
+    assert json.loads((tmp_path / "r.json").read_text())["n_pairs"] == 1
+    assert "AUC@5" in relpose.table(res)
+    (d / "pairs_with_gt.txt").write_text("a.png b.png 0 0 1 2 3\n")
+    with pytest.raises(ValueError, match="38 columns"):
+        relpose.read_pairs(d)
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_relpose_shared_runs():
+    if not SHARED.exists():
+        pytest.skip("shared data absent")
+    res = relpose.main(SHARED, weights="random", threshold=0.0, resize_max=320, max_pairs=1)
+    assert res["n_pairs"] == 1

@@ -1,0 +1,296 @@
+"""End-to-end tests of casp_hloc.match_pairs with random CasP weights on tiny synthetic images."""
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from casp_hloc import match_pairs
+from casp_hloc.conf import merge
+from casp_hloc.utils import h5
+from casp_hloc.utils.raw_matches import RawStore
+from hloc_reader import get_keypoints, get_matches, inloc_style_matches, list_h5_names
+
+REPO = Path(__file__).resolve().parents[1]
+NAMES = ["a.jpg", "b.jpg", "sub/c.png"]
+OVERRIDES = ["model.threshold=0.0", "model.resize_max=160", "batch_size=1"]
+
+
+def small_conf(**extra):
+    # num_workers=0 unless asked: spawning DataLoader workers costs seconds per run; the module
+    # fixture runs with a worker so that path is covered too.
+    return merge(match_pairs.confs["casp_sfm"],
+                 {"model": {"threshold": 0.0, "resize_max": 160}, "batch_size": 1,
+                  "num_workers": 0, **extra})
+
+
+def write_images(root: Path):
+    rng = np.random.default_rng(0)
+    base = cv2.GaussianBlur((rng.random((520, 520)) * 255).astype(np.uint8), (0, 0), 2)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)
+    (root / "sub").mkdir(parents=True, exist_ok=True)
+    for name, (w, h), off in zip(NAMES, [(160, 128), (160, 128), (313, 471)], [0, 6, 11]):
+        assert cv2.imwrite(str(root / name), base[off:off + h, off:off + w])
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mp")
+    write_images(root / "images")
+    pairs = root / "pairs.txt"
+    pairs.write_text("a.jpg b.jpg\na.jpg sub/c.png\nb.jpg sub/c.png\nb.jpg a.jpg\n")  # 1 duplicate
+    feats, matches = match_pairs.main(small_conf(num_workers=1), pairs, root / "images",
+                                      root / "ref", weights="random")
+    return root, pairs, feats, matches
+
+
+def test_outputs_are_hloc_readable(scene):
+    root, pairs, feats, matches = scene
+    assert feats == root / "ref" / "feats_matches-casp_sfm.h5"
+    assert matches == root / "ref" / "matches-casp_sfm_pairs.h5"
+    assert sorted(list_h5_names(feats)) == sorted(NAMES)
+    assert not (root / "ref" / (matches.name + ".raw")).exists()  # raw results cleaned up
+    with h5py.File(feats, "r") as f:
+        for name in NAMES:
+            g = f[name]
+            assert g["keypoints"].dtype == np.float32 and g["scores"].dtype == np.float32
+            w, h = g["image_size"][()]
+            kp = g["keypoints"][()]
+            assert len(kp) > 0
+            assert np.all(kp >= -0.5) and np.all(kp[:, 0] < w - 0.5) and np.all(kp[:, 1] < h - 0.5)
+        assert tuple(f["sub/c.png/image_size"][()]) == (313, 471)
+    total = 0
+    with h5py.File(matches, "r") as f:
+        for a, b in [("a.jpg", "b.jpg"), ("a.jpg", "sub/c.png"), ("b.jpg", "sub/c.png")]:
+            g = f[h5.names_to_pair(a, b)]  # pairs-file order, nested key
+            m0 = g["matches0"][()]
+            assert m0.dtype == np.int32 and g["matching_scores0"].dtype == np.float32
+            assert len(m0) == len(get_keypoints(feats, a))  # full length
+            m, s = get_matches(matches, b, a)  # hloc reader, reversed lookup
+            assert m.shape[1] == 2 and len(m) == (m0 >= 0).sum() and np.all(s > 0)
+            assert m[:, 0].max() < len(get_keypoints(feats, b))
+            assert len(np.unique(m[:, 0])) == len(m) == len(np.unique(m[:, 1]))  # one-to-one
+            kq, kd = inloc_style_matches(feats, matches, a, b)
+            assert len(kq) == len(kd) == len(m)
+            total += len(m)
+    assert total > 0
+    prov = h5.read_provenance(matches)
+    assert prov == h5.read_provenance(feats) and prov["conf"]["model"]["threshold"] == 0.0
+    assert prov["weights"].startswith("random")
+
+
+def test_rerun_skips_and_conf_change_refuses(scene, caplog):
+    root, pairs, feats, matches = scene
+    before = feats.read_bytes(), matches.read_bytes()
+    logging.getLogger("casp_hloc").addHandler(caplog.handler)
+    try:
+        match_pairs.main(small_conf(), pairs, root / "images", root / "ref", weights="random")
+    finally:
+        logging.getLogger("casp_hloc").removeHandler(caplog.handler)
+    assert "Nothing to match" in caplog.text
+    assert (feats.read_bytes(), matches.read_bytes()) == before
+    other = merge(small_conf(), {"merge": {"cell_size": 2}})
+    with pytest.raises(ValueError, match="--overwrite"):
+        match_pairs.main(other, pairs, root / "images", root / "ref", weights="random")
+    assert (feats.read_bytes(), matches.read_bytes()) == before
+
+
+def _run_cli(args, **kwargs):
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.Popen([sys.executable, "-m", "casp_hloc.match_pairs", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)
+
+
+def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
+    root, pairs, feats, matches = scene
+    out = tmp_path / "out"
+    args = ["--images", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
+            "--weights", "random", *OVERRIDES, "num_workers=0"]
+    proc = _run_cli(args)
+    part = out / (matches.name + ".raw") / "part-00000.bin"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if part.exists() and part.stat().st_size > 0:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert not (out / feats.name).exists() and not (out / matches.name).exists()
+    logging.getLogger("casp_hloc").addHandler(caplog.handler)
+    try:
+        f2, m2 = match_pairs.main(small_conf(num_workers=0), pairs, root / "images", out,
+                                  weights="random")
+    finally:
+        logging.getLogger("casp_hloc").removeHandler(caplog.handler)
+    assert "pairs done before" in caplog.text and "(0 pairs done before)" not in caplog.text
+    assert f2.read_bytes() == feats.read_bytes()
+    assert m2.read_bytes() == matches.read_bytes()
+
+
+def test_raw_store_cuts_partial_record(tmp_path):
+    store = RawStore(tmp_path / "raw", "fp")
+    store.open_writer(0)
+    kp = np.arange(6, dtype=np.float32).reshape(3, 2)
+    store.append("a", "b", kp, kp + 1, np.ones(3), (1, 1), (2, 2))
+    store.append("a", "c", kp, kp + 2, np.ones(3), (1, 1), (2, 2))
+    store.commit()
+    store.close()
+    part = tmp_path / "raw" / "part-00000.bin"
+    full = part.read_bytes()
+    part.write_bytes(full[:-7])  # a kill in the middle of the second record
+    assert list(RawStore(tmp_path / "raw", "fp").index()) == [("a", "b")]
+    store = RawStore(tmp_path / "raw", "fp").open_writer(0)
+    store.append("a", "c", kp, kp + 2, np.ones(3), (1, 1), (2, 2))
+    store.close()
+    assert part.read_bytes() == full
+    with pytest.raises(ValueError, match="another conf"):
+        RawStore(tmp_path / "raw", "other")
+
+
+def test_missing_unreadable_and_empty_inputs(tmp_path):
+    images = tmp_path / "images"
+    write_images(images)
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.jpg x1.jpg\nb.jpg sub/x2.jpg\na.jpg b.jpg\n")
+    with pytest.raises(FileNotFoundError) as err:
+        match_pairs.main(small_conf(), pairs, images, tmp_path / "o", weights="random")
+    assert "2 image(s)" in str(err.value) and "x1.jpg" in str(err.value) \
+        and "sub/x2.jpg" in str(err.value)
+    (images / "bad.jpg").write_bytes(b"not a jpeg at all")
+    pairs.write_text("a.jpg bad.jpg\n")
+    with pytest.raises(ValueError, match="bad.jpg"):
+        match_pairs.main(small_conf(), pairs, images, tmp_path / "o", weights="random")
+    cv2.imwrite(str(images / "tiny.jpg"), np.full((40, 60), 128, np.uint8))
+    pairs.write_text("a.jpg tiny.jpg\n")
+    with pytest.raises(ValueError, match=r"tiny.jpg \(60x40"):
+        match_pairs.main(small_conf(), pairs, images, tmp_path / "o", weights="random")
+    pairs.write_text("\n")
+    with pytest.raises(ValueError, match="pairs.txt contains no pairs"):
+        match_pairs.main(small_conf(), pairs, images, tmp_path / "o", weights="random")
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        match_pairs.main(small_conf(), pairs, tmp_path / "nowhere", tmp_path / "o")
+    with pytest.raises(ValueError, match="Unknown configuration key"):
+        match_pairs.main({"merge": {"cel_size": 1}}, pairs, images, tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_help():
+    proc = _run_cli(["--help"])
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0
+    for flag in ["--images", "--pairs", "--export_dir", "--conf", "--weights", "--features",
+                 "--matches", "--features_ref", "--max_kps", "--overwrite", "casp_aachen"]:
+        assert flag in out
+
+
+def test_reference_mode_keeps_database_and_raw_queries(scene, tmp_path):
+    root, _, feats, _ = scene
+    rng = np.random.default_rng(5)
+    base = cv2.GaussianBlur((rng.random((200, 200)) * 255).astype(np.uint8), (0, 0), 2)
+    query_dir = tmp_path / "images"
+    shutil.copytree(root / "images", query_dir)
+    cv2.imwrite(str(query_dir / "q.jpg"), cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)[:96,
+                                                                                             :160])
+    loc_pairs = tmp_path / "loc.txt"
+    loc_pairs.write_text("q.jpg a.jpg\nq.jpg sub/c.png\n")
+    out_f, out_m = tmp_path / "feats_loc.h5", tmp_path / "loc.h5"
+    f, m = match_pairs.main(small_conf(keep_raw=True), loc_pairs, query_dir, features=out_f,
+                            matches=out_m, features_ref=feats, weights="random")
+    assert (f, m) == (out_f, out_m)
+    for db in ["a.jpg", "sub/c.png"]:
+        ref = get_keypoints(feats, db)
+        assert np.array_equal(get_keypoints(f, db).view(np.uint32), ref.view(np.uint32))
+    index = RawStore(m.parent / (m.name + ".raw"), h5.read_provenance(m)["matcher_fingerprint"]
+                     ).index()
+    assert set(index) == {("a.jpg", "q.jpg"), ("sub/c.png", "q.jpg")}  # database fed first
+    from casp_hloc.utils.raw_matches import RawReader
+    reader = RawReader()
+    raw = {k: reader.read(v) for k, v in index.items()}
+    reader.close()
+    kq = get_keypoints(f, "q.jpg")
+    raw_q = np.concatenate([r[1] for r in raw.values()])
+    assert {tuple(p) for p in kq} == {tuple(p) for p in raw_q}  # raw, unmerged
+    for db in ["a.jpg", "sub/c.png"]:
+        with h5py.File(m, "r") as hf:
+            m0 = hf[h5.names_to_pair("q.jpg", db)]["matches0"][()]  # (query, db) order
+        assert len(m0) == len(kq)
+        kq_m, kd_m = inloc_style_matches(f, m, "q.jpg", db)
+        db_raw, q_raw, _ = raw[(db, "q.jpg")]
+        # each kept match pairs a raw query point with the fixed db keypoint its raw db point
+        # snapped to (within max_error network px)
+        pos = {tuple(p): i for i, p in enumerate(q_raw)}
+        for pq, pd in zip(kq_m, kd_m):
+            i = pos[tuple(pq)]
+            assert np.linalg.norm(db_raw[i] - pd) <= 1.0 * 3.0 + 1e-4  # scale <= 3 here
+
+    # hloc style: an existing output features file is extended, its images stay fixed
+    append_f = tmp_path / "feats_append.h5"
+    shutil.copyfile(feats, append_f)
+    f2, _ = match_pairs.main(small_conf(), loc_pairs, query_dir, features=append_f,
+                             matches=tmp_path / "loc2.h5", weights="random")
+    assert sorted(list_h5_names(f2)) == sorted(NAMES + ["q.jpg"])
+    for name in NAMES:
+        assert np.array_equal(get_keypoints(f2, name), get_keypoints(feats, name))
+    np.testing.assert_array_equal(get_keypoints(f2, "q.jpg"), kq)
+
+
+SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+@pytest.mark.skipif(not SACRE_COEUR.is_dir(), reason="needs ../shared/datasets/sacre_coeur")
+def test_sacre_coeur_exhaustive_is_hloc_readable(tmp_path):
+    from casp_hloc import pairs_from_exhaustive
+    from casp_hloc.utils.parsers import parse_pairs
+    from hloc_reader import check_hloc_files
+    from casp_hloc.weights import DEFAULT_WEIGHTS, resolve_weights
+    try:
+        resolve_weights(DEFAULT_WEIGHTS)
+        weights, conf = None, match_pairs.confs["casp_lite640"]
+    except Exception:  # shipped weights absent: random weights, keep every match
+        weights = "random"
+        conf = merge(match_pairs.confs["casp_lite640"], {"model": {"threshold": 0.0}})
+    pairs = pairs_from_exhaustive.main(tmp_path / "pairs.txt", image_dir=SACRE_COEUR)
+    feats, matches = match_pairs.main(conf, pairs, SACRE_COEUR, tmp_path, weights=weights)
+    assert check_hloc_files(feats, matches, parse_pairs(pairs)) > 0
+
+
+def test_overwrite_replaces_outputs_of_another_conf(scene, tmp_path):
+    root = scene[0]
+    pairs = tmp_path / "one.txt"
+    pairs.write_text("a.jpg b.jpg\n")
+    f1, m1 = match_pairs.main(small_conf(num_workers=0, keep_raw=True), pairs, root / "images",
+                              tmp_path, weights="random")
+    first = h5.read_provenance(m1)["fingerprint"]
+    other = merge(small_conf(num_workers=0), {"merge": {"cell_size": 2}, "max_kps": 10})
+    with pytest.raises(ValueError, match="--overwrite"):
+        match_pairs.main(other, pairs, root / "images", tmp_path, weights="random")
+    f2, m2 = match_pairs.main(other, pairs, root / "images", tmp_path, weights="random",
+                              overwrite=True)
+    assert (f2, m2) == (f1, m1)
+    prov = h5.read_provenance(m2)
+    assert prov["fingerprint"] != first and prov["max_kps"] == 10
+    assert prov == h5.read_provenance(f2)
+    assert all(len(get_keypoints(f2, n)) <= 10 for n in ["a.jpg", "b.jpg"])
+    assert 0 < len(get_matches(m2, "a.jpg", "b.jpg")[0]) <= 10
+
+
+def test_interrupted_final_replace_is_completed(tmp_path):
+    out = tmp_path / "final.h5"
+    tmp = tmp_path / "final.h5.tmp"
+    out.write_bytes(b"old")
+    tmp.write_bytes(b"new")
+    journal = tmp_path / "commit.json"
+    journal.write_text(f'[["{tmp}", "{out}"], ["{tmp_path / "gone.tmp"}", "{tmp_path / "x"}"]]')
+    match_pairs._finish_commit(journal)
+    assert out.read_bytes() == b"new" and not tmp.exists() and not journal.exists()

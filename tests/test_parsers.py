@@ -1,0 +1,89 @@
+import logging
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from casp_hloc import pairs_from_exhaustive
+from casp_hloc.utils.parsers import parse_image_list, parse_pairs, parse_retrieval
+
+
+def test_parse_pairs_dedup_warns(tmp_path, caplog):
+    path = tmp_path / "pairs.txt"
+    path.write_text("a.jpg b.jpg\n\nb.jpg a.jpg\nc/d.jpg a.jpg\na.jpg a.jpg\na.jpg  b.jpg\n"
+                    "c/d.jpg b.jpg")  # no trailing newline, like some shipped files
+    with caplog.at_level(logging.WARNING, logger="casp_hloc"):
+        pairs = parse_pairs(path)
+    assert pairs == [("a.jpg", "b.jpg"), ("c/d.jpg", "a.jpg"), ("c/d.jpg", "b.jpg")]
+    text = caplog.text
+    assert "2 duplicate" in text and "1 self" in text and "line 3" in text
+
+
+def test_parse_pairs_errors(tmp_path):
+    bad = tmp_path / "bad.txt"
+    bad.write_text("a b\nname with space.jpg c.jpg\n")
+    with pytest.raises(ValueError, match=r"bad.txt:2"):
+        parse_pairs(bad)
+    empty = tmp_path / "empty.txt"
+    empty.write_text("\n\n")
+    with pytest.raises(ValueError, match="empty.txt contains no pairs"):
+        parse_pairs(empty)
+    assert parse_pairs(empty, allow_empty=True) == []
+    with pytest.raises(FileNotFoundError, match="nope.txt"):
+        parse_pairs(tmp_path / "nope.txt")
+
+
+def test_parse_retrieval_ordered(tmp_path):
+    path = tmp_path / "r.txt"
+    path.write_text("q2 d9\nq1 d1\nq2 d3\nq2 d9\n")
+    ret = parse_retrieval(path)
+    assert list(ret) == ["q2", "q1"] and ret["q2"] == ["d9", "d3"]
+
+
+def test_parse_image_list(tmp_path):
+    path = tmp_path / "q.txt"
+    path.write_text("# comment\nquery/a.jpg SIMPLE_RADIAL 1600 1200 1469.2 800 600 -0.03\n\n"
+                    "b.jpg PINHOLE 640 480 500 501 320 240\n")
+    images = parse_image_list(path)
+    assert [n for n, _ in images] == ["query/a.jpg", "b.jpg"]
+    cam = images[0][1]
+    assert cam["model"] == "SIMPLE_RADIAL" and (cam["width"], cam["height"]) == (1600, 1200)
+    assert cam["params"].dtype == np.float64 and cam["params"].tolist() == [1469.2, 800, 600, -0.03]
+    assert parse_image_list(path, with_intrinsics=False) == ["query/a.jpg", "b.jpg"]
+    bad = tmp_path / "bad.txt"
+    bad.write_text("a.jpg PINHOLE w 480 1 2 3 4\n")
+    with pytest.raises(ValueError, match="bad.txt:1"):
+        parse_image_list(bad)
+    (tmp_path / "e.txt").write_text("")
+    with pytest.raises(ValueError, match="no images"):
+        parse_image_list(tmp_path / "e.txt")
+
+
+def test_pairs_from_exhaustive(tmp_path):
+    img = tmp_path / "images"
+    (img / "sub").mkdir(parents=True)
+    for name in ["b.jpg", "a.png", "sub/c.JPG", "notes.txt"]:
+        (img / name).write_bytes(b"x")
+    out = pairs_from_exhaustive.main(tmp_path / "p.txt", image_dir=img)
+    assert parse_pairs(out) == [("a.png", "b.jpg"), ("a.png", "sub/c.JPG"), ("b.jpg", "sub/c.JPG")]
+    out = pairs_from_exhaustive.main(tmp_path / "q.txt", image_list=["q1", "a.png"], ref_dir=img)
+    lines = out.read_text().split("\n")
+    assert lines[:3] == ["q1 a.png", "q1 b.jpg", "q1 sub/c.JPG"] and lines[3:] == ["a.png b.jpg", "a.png sub/c.JPG", ""]
+    with pytest.raises(ValueError, match="at most one"):
+        pairs_from_exhaustive.main(tmp_path / "x.txt", image_list=["a"], image_dir=img)
+    with pytest.raises(FileNotFoundError, match="missing"):
+        pairs_from_exhaustive.main(tmp_path / "x.txt", image_dir=tmp_path / "missing")
+
+
+def test_pairs_from_exhaustive_cli(tmp_path):
+    lst = tmp_path / "list.txt"
+    lst.write_text("x.jpg\ny.jpg\nz.jpg\n")
+    out = tmp_path / "pairs.txt"
+    run = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_exhaustive", "--image_list",
+                          str(lst), "--output", str(out)], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert out.read_text() == "x.jpg y.jpg\nx.jpg z.jpg\ny.jpg z.jpg\n"
+    run = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_exhaustive", "--help"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0 and "--image_dir" in run.stdout

@@ -1,0 +1,131 @@
+"""Training loop: a few steps reduce the loss, resume is exact, time budget, export, CLI."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from casp_hloc.conf import merge
+from casp_hloc.train import supervision
+from casp_hloc.train.data import HomographyPairs, collate
+from casp_hloc.train.losses import casp_loss
+from casp_hloc.train.trainer import build_model, confs, default_conf, export, main
+
+from test_train_data import texture
+
+TINY = {"homography": {"size": (64, 64), "photometric": False, "rotation_deg": 10.0, "rotation_wide_prob": 0.0,
+                       "scale_range": (0.8, 1.25), "perspective": 0.05},
+        "pairs_per_photo": 3, "batch_size": 1, "warmup_steps": 1, "lr": 1e-4, "max_fine": 16,
+        "checkpoint_every_s": 1e9, "log_every": 1}
+
+
+@pytest.fixture
+def photos(tmp_path):
+    d = tmp_path / "photos"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), cv2.GaussianBlur(texture(160, 200, 5), (0, 0), 1.5))
+    return d
+
+
+def test_few_steps_reduce_loss(photos):
+    conf = merge(default_conf, TINY)
+    torch.manual_seed(0)
+    model = build_model(conf)
+    model.train()
+    ds = HomographyPairs(photos, conf["homography"], length=2)
+    batch = collate([ds[0], ds[1]])
+    spv = supervision.build(batch["samples"], ds.size, conf["max_fine"])
+    assert spv["gt8"].shape[1] > 20
+    data = {"image0": batch["image0"], "image1": batch["image1"],
+            **{k: spv[k] for k in ("spv_prior0to1", "spv_prior1to0", "spv_coarse_indices")}}
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    losses = []
+    for _ in range(4):
+        loss, logs = casp_loss(model(data), spv)
+        losses.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.8 * losses[0], losses
+
+
+def _weights(path):
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def test_resume_is_exact_and_budget_and_export(photos, tmp_path):
+    conf = merge(default_conf, TINY)
+    straight = main(conf, photos, tmp_path / "a", max_steps=3, num_threads=1)
+    main(conf, photos, tmp_path / "b", max_steps=1, num_threads=1)
+    with pytest.raises(FileExistsError):
+        main(conf, photos, tmp_path / "b", max_steps=3)
+    with pytest.raises(ValueError, match="another conf"):
+        main(merge(conf, {"lr": 5e-4}), photos, tmp_path / "b", max_steps=3, resume=True)
+    resumed = main(conf, photos, tmp_path / "b", max_steps=3, resume=True, num_threads=1)
+    wa, wb = _weights(straight), _weights(resumed)
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+    ck = torch.load(resumed, map_location="cpu", weights_only=False)
+    assert ck["step"] == 3 and "optimizer" in ck and "rng" in ck
+    # the loss log has one record per step, continued across the resume
+    steps = [json.loads(line)["step"] for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3]
+    # a zero time budget stops before the first step and still saves
+    out = main(conf, photos, tmp_path / "c", max_steps=3, time_budget=0.0)
+    assert torch.load(out, map_location="cpu", weights_only=False)["step"] == 0
+    # fp16 export: small and loadable into the model
+    w = export(straight, tmp_path / "w.pth")
+    assert w.stat().st_size < 30 * 2**20
+    sd = torch.load(w, map_location="cpu")
+    assert all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
+    model = build_model(conf)
+    model.load_state_dict(sd)
+    for k, v in model.state_dict().items():
+        ref = wa[k].half().to(v.dtype) if wa[k].is_floating_point() else wa[k]
+        torch.testing.assert_close(v, ref, rtol=0, atol=0, msg=k)
+
+
+def test_presets_are_valid():
+    for name, c in confs.items():
+        merge(default_conf, c)
+
+
+@pytest.mark.parametrize("module", ["casp_hloc.train", "casp_hloc.eval.homography", "casp_hloc.eval.relpose"])
+def test_cli_help(module):
+    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "usage" in r.stdout
+
+
+def test_sigterm_saves_and_exits(photos, tmp_path):
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "casp_hloc.train", "--data_dir", str(photos), "--run_dir", str(run),
+           "--max_steps", "100000", "--num_threads", "1", "log_every=1", "homography.size=[64,64]",
+           "max_fine=8", "pairs_per_photo=3"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and not ((run / "log.jsonl").exists() and (run / "log.jsonl").read_text()):
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert "SIGTERM" in err
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["step"] >= 1
+    assert (run / "latest_fp16.pth").exists()
