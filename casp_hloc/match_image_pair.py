@@ -34,7 +34,7 @@ def demo_pair(seed: int = 0, width: int = 640, height: int = 480) -> tuple[np.nd
 
 
 def main(image0: Path | None, image1: Path | None, out: Path, weights: str | None = None,
-         resize_max: int | None = 1024, threshold: float = 0.2, demo: bool = False,
+         resize_max: int | None = 1024, threshold: float | None = None, demo: bool = False,
          device: str | None = None) -> Path:
     from .matchers import CasPMatcher
 
@@ -65,8 +65,8 @@ def cli(argv=None) -> None:
                         help="weights name or .pth path, default: the shipped casp_hloc weights")
     parser.add_argument("--resize_max", type=int, default=1024,
                         help="long side fed to the network, default: %(default)s")
-    parser.add_argument("--threshold", type=float, default=0.2,
-                        help="coarse confidence threshold, default: %(default)s")
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="coarse confidence threshold, default: the weights' recommended value")
     parser.add_argument("--demo", action="store_true",
                         help="match a synthetic pair rendered by the project itself")
     parser.add_argument("--device", default=None, help="torch device, default: cuda if available")

@@ -31,7 +31,8 @@ class CasPMatcher:
         "model": None,            # casp_lite | casp_full; None = inferred from the weights
         "resize_max": 1024,       # long side fed to the network (None = keep size)
         "resize_force": False,    # also upscale images smaller than resize_max
-        "threshold": 0.2,         # coarse confidence threshold (official default)
+        "threshold": None,        # coarse confidence threshold; None = the weights' recommended
+                                  # value (official default 0.2, see casp_hloc.weights.WEIGHTS)
         "topk": 8,                # 1/16 priors per token
         "border_removal": 2,      # 1/8 tokens this close to the border cannot match
         "batch_size": 4,          # pairs per forward when network sizes agree
@@ -50,18 +51,20 @@ class CasPMatcher:
         self.device = torch.device(device if device is not None else
                                    ("cuda" if torch.cuda.is_available() else "cpu"))
         if weights == "random":
+            if self.conf["threshold"] is None:
+                self.conf["threshold"] = 0.2
+            # deterministic random weights (tests, benchmarks): PyTorch's default init drawn
+            # from a private RNG stream; the global RNG state is left untouched
             name = self.conf["model"] or "casp_lite"
-            model = CasP(self._model_config(name))
-            gen = torch.Generator().manual_seed(int(self.conf["seed"]))
-            with torch.no_grad():
-                for p in model.parameters():
-                    if p.dim() > 1:
-                        bound = 1.0 / np.sqrt(np.prod(p.shape[1:]))
-                        p.copy_((torch.rand(p.shape, generator=gen) * 2 - 1) * bound)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(self.conf["seed"]))
+                model = CasP(self._model_config(name))
             self.weights_id = f"random:{name}:{self.conf['seed']}"
         else:
             path, entry = resolve_weights(weights)
             state = load_state_dict(path)
+            if self.conf["threshold"] is None:
+                self.conf["threshold"] = entry.threshold if entry else 0.2
             name = self.conf["model"] or (entry.model if entry else infer_model_name(state))
             model = CasP(self._model_config(name))
             model.load_state_dict(state)

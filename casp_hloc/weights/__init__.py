@@ -23,6 +23,7 @@ class WeightsEntry:
     sha256: str | None   # expected sha256 of the file (None: not verified)
     model: str           # casp_full | casp_lite
     source: str          # where a user gets the file
+    threshold: float = 0.2  # recommended coarse threshold for these weights
 
 
 WEIGHTS: dict[str, WeightsEntry] = {
