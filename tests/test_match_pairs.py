@@ -13,6 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
+from casp_hloc.utils.image import network_size
 from casp_hloc import match_pairs
 from casp_hloc.conf import merge
 from casp_hloc.utils import h5
@@ -228,9 +229,12 @@ def test_reference_mode_keeps_database_and_raw_queries(scene, tmp_path):
         # each kept match pairs a raw query point with the fixed db keypoint its raw db point
         # snapped to (within max_error network px)
         pos = {tuple(p): i for i, p in enumerate(q_raw)}
+        w, h = h5.read_image_size(feats, db)
+        nw, nh = network_size(w, h, 160)
+        radius = 1.0 * np.mean([w / nw, h / nh])  # max_error (network px) in original px
         for pq, pd in zip(kq_m, kd_m):
             i = pos[tuple(pq)]
-            assert np.linalg.norm(db_raw[i] - pd) <= 1.0 * 3.0 + 1e-4  # scale <= 3 here
+            assert np.linalg.norm(db_raw[i] - pd) <= radius + 1e-4
 
     # hloc style: an existing output features file is extended, its images stay fixed
     append_f = tmp_path / "feats_append.h5"
