@@ -24,13 +24,15 @@ class WeightsEntry:
     model: str           # casp_full | casp_lite
     source: str          # where a user gets the file
     threshold: float = 0.2  # recommended coarse threshold for these weights
+    preliminary: bool = False  # True: known to be under-trained (see the model card)
 
 
 WEIGHTS: dict[str, WeightsEntry] = {
     # project-trained lite model, shipped inside the package (see weights/README.md)
     "casp_hloc_lite": WeightsEntry(
         "casp_hloc_lite_v1_fp16.pth", None, "casp_lite",
-        "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing"),
+        "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing",
+        preliminary=True),
     # official checkpoints (full model), distributed by the CasP authors through their demo only
     "casp_outdoor": WeightsEntry(
         "casp_outdoor.pth", None, "casp_full",
