@@ -31,7 +31,6 @@ integers); see :mod:`casp_hloc.utils.pixels`.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 from typing import Mapping
@@ -43,7 +42,8 @@ from ..datasets.common import read_manifest
 from ..evaluate import THRESHOLDS, evaluate
 from ..utils.parsers import parse_image_list, parse_pairs
 from ..utils.poses import read_poses
-from .common import StepTimer, check_run_record, check_single_process, recall_table, write_json
+from .common import (StepTimer, check_run_record, check_single_process, print_summary,
+                     recall_table, write_json)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -264,17 +264,7 @@ def cli(argv=None) -> Path:
         _, base = resolve_conf(args["conf"], mini)
         args["conf"] = merge(base, overrides)
     results = main(**args)
-    outputs = Path(args["outputs"])
-    print(f"Submission file: {results}")
-    if (outputs / "eval.json").exists():
-        ev = json.loads((outputs / "eval.json").read_text())
-        print("Recall (fraction of queries within (m, deg)):")
-        print(recall_table({g: ev[g] for g in ("day", "night")}, THRESHOLDS["aachen"]))
-    timings = Path(outputs / "timings.json")
-    if timings.exists():
-        print("Wall time per step (s): " + ", ".join(
-            f"{k} {v:.1f}" for k, v in json.loads(timings.read_text()).items()
-            if isinstance(v, (int, float))))
+    print_summary(results, Path(args["outputs"]), THRESHOLDS["aachen"])
     return results
 
 

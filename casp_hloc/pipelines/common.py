@@ -92,3 +92,19 @@ def recall_table(groups: Mapping[str, list[float]], thresholds) -> str:
     for g, vals in groups.items():
         rows.append(f"{g:8}" + "".join(f"{100 * v:>13.1f}%" for v in vals))
     return "\n".join(rows)
+
+
+def print_summary(results: Path, outputs: Path, thresholds) -> None:
+    """CLI summary: the submission file, the recall table (when evaluated), wall time per step."""
+    print(f"Submission file: {results}")
+    eval_path = Path(outputs) / "eval.json"
+    if eval_path.exists():
+        ev = json.loads(eval_path.read_text())
+        groups = {k: v for k, v in ev.items() if k != "thresholds"}
+        print("Recall (fraction of queries within (m, deg)):")
+        print(recall_table(groups, thresholds))
+    timings = Path(outputs) / "timings.json"
+    if timings.exists():
+        print("Wall time per step (s): " + ", ".join(
+            f"{k} {v:.1f}" for k, v in json.loads(timings.read_text()).items()
+            if isinstance(v, (int, float))))

@@ -22,7 +22,6 @@ Wall times per step: ``<outputs>/timings.json``; resolved conf and inputs:
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 from pathlib import Path
 from typing import Mapping
@@ -34,7 +33,8 @@ from ..datasets.common import read_manifest
 from ..evaluate import THRESHOLDS, evaluate
 from ..utils.parsers import parse_pairs
 from ..utils.poses import read_poses
-from .common import StepTimer, check_run_record, check_single_process, recall_table, write_json
+from .common import (StepTimer, check_run_record, check_single_process, print_summary,
+                     recall_table, write_json)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -202,18 +202,7 @@ def cli(argv=None) -> Path:
         _, base = resolve_conf(args["conf"], mini)
         args["conf"] = merge(base, overrides)
     results = main(**args)
-    outputs = Path(args["outputs"])
-    print(f"Submission file: {results}")
-    if (outputs / "eval.json").exists():
-        ev = json.loads((outputs / "eval.json").read_text())
-        groups = {k: v for k, v in ev.items() if k != "thresholds"}
-        print("Recall (fraction of queries within (m, deg)):")
-        print(recall_table(groups, THRESHOLDS["inloc"]))
-    timings = outputs / "timings.json"
-    if timings.exists():
-        print("Wall time per step (s): " + ", ".join(
-            f"{k} {v:.1f}" for k, v in json.loads(timings.read_text()).items()
-            if isinstance(v, (int, float))))
+    print_summary(results, Path(args["outputs"]), THRESHOLDS["inloc"])
     return results
 
 
