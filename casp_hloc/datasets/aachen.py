@@ -29,15 +29,14 @@ camera parameters are COLMAP's (principal point (W/2, H/2) for a centred camera)
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .common import (build_cached, colmap_binary_counts, default_root, overlap_scores,
-                     photometric, pose_lines, read_manifest, write_colmap_binary, write_image,
-                     write_text)
+from .common import (build_cached, colmap_binary_counts, default_root, generated_by,
+                     generator_parser, overlap_scores, photometric, pose_lines,
+                     write_colmap_binary, write_image, write_text)
 
 GENERATOR_VERSION = 1
 MODEL_DIR = "3D-models/aachen_v_1_1"
@@ -271,19 +270,11 @@ def main(dataset_root: Path | None = None, variant: str = "default",
 
 
 def is_mini(dataset: Path) -> bool:
-    m = read_manifest(dataset)
-    return m is not None and m.get("generator") == "casp_hloc.datasets.aachen"
+    return generated_by(dataset, "casp_hloc.datasets.aachen")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m casp_hloc.datasets.aachen",
-                                     description="Generate the embedded mini Aachen-like dataset.")
-    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
-                        help="parent folder (default: <repo>/datasets or $CASP_HLOC_DATASETS)")
-    parser.add_argument("--variant", default="default", choices=list(VARIANTS),
-                        help="size of the dataset, default: %(default)s")
-    parser.add_argument("--overwrite", action="store_true", help="regenerate even if cached")
-    return parser
+def build_parser():
+    return generator_parser("python -m casp_hloc.datasets.aachen", "Generate the embedded mini Aachen-like dataset.", VARIANTS)
 
 
 if __name__ == "__main__":

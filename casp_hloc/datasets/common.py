@@ -223,3 +223,22 @@ def overlap_scores(scene, query_view, query_depth: np.ndarray, views: Sequence,
         return np.zeros(len(views))
     X = backproject(xy, z[keep], query_view.K, query_view.R, query_view.t)
     return np.array([scene.visible(X, v).mean() for v in views])
+
+
+def generated_by(dataset: Path, generator: str) -> bool:
+    """True if ``dataset`` is an embedded mini dataset written by ``generator`` (its manifest)."""
+    m = read_manifest(dataset)
+    return m is not None and m.get("generator") == generator
+
+
+def generator_parser(prog: str, description: str, variants: Sequence[str]):
+    """The CLI shared by the dataset generators (flags = their ``main`` keywords)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
+                        help="parent folder (default: <repo>/datasets or $CASP_HLOC_DATASETS)")
+    parser.add_argument("--variant", default="default", choices=list(variants),
+                        help="size of the dataset, default: %(default)s")
+    parser.add_argument("--overwrite", action="store_true", help="regenerate even if cached")
+    return parser

@@ -30,15 +30,14 @@ synthetic room (world unit 1 m) with its own frame, like InLoc's DUC1 and DUC2.
 """
 from __future__ import annotations
 
-import argparse
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .common import build_cached, default_root, overlap_scores, photometric, pose_lines, \
-    read_manifest, write_image, write_text
+from .common import (build_cached, default_root, generated_by, generator_parser, overlap_scores,
+                     photometric, pose_lines, write_image, write_text)
 
 GENERATOR_VERSION = 1
 QUERY_DIR = "query/iphone7"
@@ -313,19 +312,11 @@ def main(dataset_root: Path | None = None, variant: str = "default",
 
 
 def is_mini(dataset: Path) -> bool:
-    m = read_manifest(dataset)
-    return m is not None and m.get("generator") == "casp_hloc.datasets.inloc"
+    return generated_by(dataset, "casp_hloc.datasets.inloc")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m casp_hloc.datasets.inloc",
-                                     description="Generate the embedded mini InLoc-like dataset.")
-    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
-                        help="parent folder (default: <repo>/datasets or $CASP_HLOC_DATASETS)")
-    parser.add_argument("--variant", default="default", choices=list(VARIANTS),
-                        help="size of the dataset, default: %(default)s")
-    parser.add_argument("--overwrite", action="store_true", help="regenerate even if cached")
-    return parser
+def build_parser():
+    return generator_parser("python -m casp_hloc.datasets.inloc", "Generate the embedded mini InLoc-like dataset.", VARIANTS)
 
 
 if __name__ == "__main__":
