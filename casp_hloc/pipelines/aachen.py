@@ -36,19 +36,16 @@ from pathlib import Path
 from typing import Mapping
 
 from .. import localize_sfm, match_pairs, pairs_from_covisibility, triangulation
-from ..conf import merge, parse_overrides
+from ..conf import merge
 from ..datasets import aachen as aachen_ds
 from ..datasets.common import read_manifest
-from ..evaluate import THRESHOLDS, evaluate
 from ..utils.parsers import parse_image_list, parse_pairs
-from ..utils.poses import read_poses
-from .common import (StepTimer, check_run_record, check_single_process, print_summary,
-                     recall_table, write_json)
+from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
+                     run_cli)
 
 logger = logging.getLogger("casp_hloc")
 
 DEFAULT_OUTPUTS = Path("outputs/aachen")
-EVAL_THRESHOLDS = [[0.25, 2], [0.5, 5], [5, 10]]
 
 confs: dict[str, dict] = {
     # the real dataset: match_pairs' casp_aachen preset (1024 px, 2x2-node cells, 8192 kps per
@@ -131,21 +128,6 @@ def _check_inputs(dataset: Path, query_pairs: Path) -> tuple[dict, list]:
     return layout, queries
 
 
-def _evaluate(dataset: Path, manifest: dict, results: Path, path: Path) -> dict:
-    groups, details = {}, {}
-    poses = read_poses(results)  # basenames, like the ground truth
-    for group in ("day", "night"):
-        gt = read_poses(dataset / manifest["ground_truth"][group])
-        report = evaluate({k: v for k, v in poses.items() if k in gt}, gt, "aachen")
-        groups[group] = report["recall"]
-        details[group] = {k: report[k] for k in ("num_queries", "num_localized", "missing",
-                                                   "median_rotation_deg", "median_translation_m")}
-        details[group]["errors_deg_m"] = {k: list(v) for k, v in report["errors"].items()}
-    write_json(path, {"thresholds": EVAL_THRESHOLDS, **groups})
-    write_json(path.with_name("eval_details.json"), details)
-    return groups
-
-
 def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis: int | None = None,
          query_pairs: Path | None = None, conf: str | Mapping | None = None,
          weights: str | None = None, overwrite: bool = False, dataset_root: Path | None = None,
@@ -215,14 +197,7 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
                           features=paths["query_features"], matches=paths["loc_matches"],
                           results=paths["results"], conf=conf["localization"],
                           overwrite=overwrite)
-    logger.info("Submission file (visuallocalization.net, Aachen Day-Night v1.1): %s",
-                paths["results"])
-    if manifest is not None and manifest.get("ground_truth"):
-        with timer.step("evaluate"):
-            groups = _evaluate(dataset, manifest, paths["results"], paths["eval"])
-        logger.info("Recall on %s:\n%s", dataset.name, recall_table(groups, THRESHOLDS["aachen"]))
-    timer.write()
-    return paths["results"]
+    return finish(timer, paths["results"], "Aachen Day-Night v1.1", "aachen", dataset, manifest, paths["eval"])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -231,8 +206,6 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Trailing key=value arguments override the conf, e.g. matcher.model.threshold=0.3 "
                "matcher.batch_size=8 localization.ransac.max_error=12. Without --dataset the "
                "embedded mini dataset is used (generated on first use) and recall is printed.")
-    parser.add_argument("--outputs", type=Path, default=DEFAULT_OUTPUTS,
-                        help="output folder, default: %(default)s")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="Aachen v1.1 root (images_upright/, 3D-models/aachen_v_1_1/, "
                              "queries/); default: the embedded mini dataset")
@@ -242,30 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--query_pairs", type=Path, default=None,
                         help="retrieval pairs 'query db', e.g. hloc's pairs-query-netvlad50.txt "
                              "(required with --dataset)")
-    parser.add_argument("--conf", default=None, choices=list(confs),
-                        help="preset (default: casp_aachen_mini on the mini dataset, "
-                             "else casp_aachen)")
-    parser.add_argument("--weights", default=None,
-                        help="CasP weights: path or name (default: the shipped casp_hloc_lite)")
-    parser.add_argument("--overwrite", action="store_true", help="redo every step")
-    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
-                        help="where the embedded dataset is cached (default: <repo>/datasets)")
-    parser.add_argument("--variant", default="default", choices=list(aachen_ds.VARIANTS),
-                        help="size of the embedded dataset, default: %(default)s")
-    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, aachen_ds.VARIANTS, "casp_aachen_mini", "casp_aachen")
     return parser
 
 
 def cli(argv=None) -> Path:
-    args = vars(build_parser().parse_args(argv))
-    overrides = parse_overrides(args.pop("overrides"))
-    if overrides:
-        mini = args["dataset"] is None or aachen_ds.is_mini(args["dataset"])
-        _, base = resolve_conf(args["conf"], mini)
-        args["conf"] = merge(base, overrides)
-    results = main(**args)
-    print_summary(results, Path(args["outputs"]), THRESHOLDS["aachen"])
-    return results
+    return run_cli(build_parser(), main, resolve_conf, aachen_ds.is_mini, "aachen", argv)
 
 
 if __name__ == "__main__":

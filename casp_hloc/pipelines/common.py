@@ -11,6 +11,8 @@ from pathlib import Path
 from typing import Any, Iterator, Mapping
 
 from ..conf import fingerprint, to_json
+from ..evaluate import THRESHOLDS, evaluate
+from ..utils.poses import read_poses
 
 logger = logging.getLogger("casp_hloc")
 
@@ -108,3 +110,68 @@ def print_summary(results: Path, outputs: Path, thresholds) -> None:
         print("Wall time per step (s): " + ", ".join(
             f"{k} {v:.1f}" for k, v in json.loads(timings.read_text()).items()
             if isinstance(v, (int, float))))
+
+
+def evaluate_groups(dataset: Path, ground_truth: Mapping[str, str], results: Path, path: Path,
+                    kind: str) -> dict:
+    """Evaluate ``results`` against each group's ground-truth poses (``{group: file relative to
+    dataset}``, in that order) with ``kind``'s thresholds (``"aachen"`` | ``"inloc"``); writes
+    the recall to ``path`` and per-query errors beside it (``eval_details.json``)."""
+    groups, details = {}, {}
+    poses = read_poses(results)  # basenames, like the ground truth
+    for group, gt_file in ground_truth.items():
+        gt = read_poses(Path(dataset) / gt_file)
+        report = evaluate({k: v for k, v in poses.items() if k in gt}, gt, kind)
+        groups[group] = report["recall"]
+        details[group] = {k: report[k] for k in ("num_queries", "num_localized", "missing",
+                                                   "median_rotation_deg", "median_translation_m")}
+        details[group]["errors_deg_m"] = {k: list(v) for k, v in report["errors"].items()}
+    write_json(path, {"thresholds": [list(t) for t in THRESHOLDS[kind]], **groups})
+    write_json(Path(path).with_name("eval_details.json"), details)
+    return groups
+
+
+def finish(timer: StepTimer, results: Path, benchmark: str, kind: str, dataset: Path,
+           manifest: Mapping | None, eval_path: Path) -> Path:
+    """The pipelines' last steps: name the submission file, evaluate it when the dataset ships
+    ground truth (the embedded mini datasets), write the step times; returns ``results``."""
+    logger.info("Submission file (visuallocalization.net, %s): %s", benchmark, results)
+    if manifest is not None and manifest.get("ground_truth"):
+        with timer.step("evaluate"):
+            groups = evaluate_groups(dataset, manifest["ground_truth"], results, eval_path, kind)
+        logger.info("Recall on %s:\n%s", Path(dataset).name, recall_table(groups, THRESHOLDS[kind]))
+    timer.write()
+    return results
+
+
+def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_conf: str,
+                         full_conf: str) -> None:
+    """Arguments both pipeline CLIs share (their ``main`` keywords of the same names)."""
+    parser.add_argument("--outputs", type=Path, default=default_outputs,
+                        help="output folder, default: %(default)s")
+    parser.add_argument("--conf", default=None, choices=list(confs),
+                        help=f"preset (default: {mini_conf} on the mini dataset, else {full_conf})")
+    parser.add_argument("--weights", default=None,
+                        help="CasP weights: path or name (default: the shipped casp_hloc_lite)")
+    parser.add_argument("--overwrite", action="store_true", help="redo every step")
+    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
+                        help="where the embedded dataset is cached (default: <repo>/datasets)")
+    parser.add_argument("--variant", default="default", choices=list(variants),
+                        help="size of the embedded dataset, default: %(default)s")
+    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+
+
+def run_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
+    """Parse ``argv``, fold trailing ``key=value`` overrides into the resolved preset, run
+    ``main`` and print the summary."""
+    from ..conf import merge, parse_overrides
+
+    args = vars(parser.parse_args(argv))
+    overrides = parse_overrides(args.pop("overrides"))
+    if overrides:
+        mini = args["dataset"] is None or is_mini(args["dataset"])
+        _, base = resolve_conf(args["conf"], mini)
+        args["conf"] = merge(base, overrides)
+    results = main(**args)
+    print_summary(results, Path(args["outputs"]), THRESHOLDS[kind])
+    return results

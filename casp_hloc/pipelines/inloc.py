@@ -27,19 +27,16 @@ from pathlib import Path
 from typing import Mapping
 
 from .. import localize_inloc, match_pairs
-from ..conf import merge, parse_overrides
+from ..conf import merge
 from ..datasets import inloc as inloc_ds
 from ..datasets.common import read_manifest
-from ..evaluate import THRESHOLDS, evaluate
 from ..utils.parsers import parse_pairs
-from ..utils.poses import read_poses
-from .common import (StepTimer, check_run_record, check_single_process, print_summary,
-                     recall_table, write_json)
+from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
+                     run_cli)
 
 logger = logging.getLogger("casp_hloc")
 
 DEFAULT_OUTPUTS = Path("outputs/inloc")
-EVAL_THRESHOLDS = [[0.25, 10], [0.5, 10], [1.0, 10]]
 
 confs: dict[str, dict] = {
     # the real dataset: match_pairs' casp_inloc preset (1024 px, both sides new, no cap) and
@@ -82,21 +79,6 @@ def output_paths(outputs: Path, conf: Mapping, pairs: Path) -> dict[str, Path]:
         "timings": outputs / "timings.json",
         "record": outputs / "pipeline.json",
     }
-
-
-def _evaluate(dataset: Path, manifest: dict, results: Path, path: Path) -> dict:
-    groups, details = {}, {}
-    poses = read_poses(results)  # basenames, like the ground truth
-    for group, gt_file in sorted(manifest["ground_truth"].items()):
-        gt = read_poses(dataset / gt_file)
-        report = evaluate({k: v for k, v in poses.items() if k in gt}, gt, "inloc")
-        groups[group] = report["recall"]
-        details[group] = {k: report[k] for k in ("num_queries", "num_localized", "missing",
-                                                   "median_rotation_deg", "median_translation_m")}
-        details[group]["errors_deg_m"] = {k: list(v) for k, v in report["errors"].items()}
-    write_json(path, {"thresholds": EVAL_THRESHOLDS, **groups})
-    write_json(path.with_name("eval_details.json"), details)
-    return groups
 
 
 def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, pairs: Path | None = None,
@@ -155,13 +137,7 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, pairs: Pa
         localize_inloc.main(dataset_dir=dataset, retrieval=pairs, features=paths["features"],
                             matches=paths["matches"], results=paths["results"],
                             conf=conf["localization"], overwrite=overwrite)
-    logger.info("Submission file (visuallocalization.net, InLoc): %s", paths["results"])
-    if manifest is not None and manifest.get("ground_truth"):
-        with timer.step("evaluate"):
-            groups = _evaluate(dataset, manifest, paths["results"], paths["eval"])
-        logger.info("Recall on %s:\n%s", dataset.name, recall_table(groups, THRESHOLDS["inloc"]))
-    timer.write()
-    return paths["results"]
+    return finish(timer, paths["results"], "InLoc", "inloc", dataset, manifest, paths["eval"])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,40 +146,20 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Trailing key=value arguments override the conf, e.g. matcher.model.resize_max=1280 "
                "localization.ransac.max_error=48. Without --dataset the embedded mini dataset is "
                "used (generated on first use) and recall is printed.")
-    parser.add_argument("--outputs", type=Path, default=DEFAULT_OUTPUTS,
-                        help="output folder, default: %(default)s")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="InLoc root (query/iphone7/, database/cutouts/, "
                              "database/alignments/); default: the embedded mini dataset")
     parser.add_argument("--pairs", type=Path, default=None,
                         help="pairs 'query cutout', e.g. hloc's pairs-query-netvlad40.txt "
                              "(required with --dataset)")
-    parser.add_argument("--conf", default=None, choices=list(confs),
-                        help="preset (default: casp_inloc_mini on the mini dataset, "
-                             "else casp_inloc)")
-    parser.add_argument("--weights", default=None,
-                        help="CasP weights: path or name (default: the shipped casp_hloc_lite)")
     parser.add_argument("--skip_matches", type=int, default=None,
                         help="ignore cutouts with fewer matches (default: the conf's, 20)")
-    parser.add_argument("--overwrite", action="store_true", help="redo every step")
-    parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
-                        help="where the embedded dataset is cached (default: <repo>/datasets)")
-    parser.add_argument("--variant", default="default", choices=list(inloc_ds.VARIANTS),
-                        help="size of the embedded dataset, default: %(default)s")
-    parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
+    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, inloc_ds.VARIANTS, "casp_inloc_mini", "casp_inloc")
     return parser
 
 
 def cli(argv=None) -> Path:
-    args = vars(build_parser().parse_args(argv))
-    overrides = parse_overrides(args.pop("overrides"))
-    if overrides:
-        mini = args["dataset"] is None or inloc_ds.is_mini(args["dataset"])
-        _, base = resolve_conf(args["conf"], mini)
-        args["conf"] = merge(base, overrides)
-    results = main(**args)
-    print_summary(results, Path(args["outputs"]), THRESHOLDS["inloc"])
-    return results
+    return run_cli(build_parser(), main, resolve_conf, inloc_ds.is_mini, "inloc", argv)
 
 
 if __name__ == "__main__":

@@ -204,7 +204,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     log_f = open(run_dir / "log.jsonl", "a")
     last_ckpt_time, last_ckpt_step = time.time(), step
     acc: dict[str, list[float]] = {}
-    stopped_by_budget = False
+    stopped_by_budget = stopped_by_signal = False
     model.train()
     stop = {"signal": None}
     old_handler = None
@@ -215,6 +215,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
         while step < conf["max_steps"]:
             if stop["signal"] is not None:
                 logger.warning("SIGTERM received: stopping at step %d", step)
+                stopped_by_signal = True
                 break
             if time_budget is not None and time.time() - start_time > time_budget:
                 stopped_by_budget = True
@@ -280,6 +281,6 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     save()
     if export_path is not None:
         export(ckpt_path, Path(export_path))
-    if not stopped_by_budget:
+    if not (stopped_by_budget or stopped_by_signal):
         logger.info("Finished %d steps", step)
     return ckpt_path
