@@ -4,7 +4,11 @@ All keypoints are in original-image pixels with pixel centres at integers (OpenC
 """
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -106,3 +110,42 @@ def format_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
     widths = [max(len(h), *(len(b[c]) for b in body)) if body else len(h) for c, h in enumerate(head)]
     line = lambda cells: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(cells, widths)))
     return "\n".join([line(head), line(["-" * w for w in widths])] + [line(b) for b in body])
+
+
+def method_summary(per_pair: list[dict], method, thresholds) -> dict:
+    """AUC (in %) at ``thresholds`` of the per-pair ``error`` of ``method`` and its mean matches,
+    inliers and seconds per pair."""
+    recs = [r[method.name] for r in per_pair]
+    a = auc([r["error"] for r in recs], thresholds)
+
+    def mean(key):
+        return float(np.mean([r[key] for r in recs])) if recs else 0.0
+
+    return {**{f"auc@{t}": 100 * v for t, v in zip(thresholds, a)}, "matches": mean("matches"),
+            "inliers": mean("inliers"), "time": mean("time"), "fingerprint": method.fingerprint}
+
+
+def write_result(json_path: Path, result: dict) -> Path:
+    """Write an evaluation result as JSON atomically (NaN -> null)."""
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = json_path.with_name(json_path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2, default=lambda x: None if x != x else str(x)))
+    os.replace(tmp, json_path)
+    return json_path
+
+
+def eval_parser(prog: str, description: str, ransac_thresh: float, ransac_help: str) -> argparse.ArgumentParser:
+    """The evaluation CLIs' shared flags (keywords of their ``main``)."""
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--weights", default=None, help="path / weights-table name / 'random'; default: shipped")
+    p.add_argument("--resize_max", type=int, default=640)
+    p.add_argument("--json", dest="json_path", type=Path, default=None)
+    p.add_argument("--max_pairs", type=int, default=None)
+    p.add_argument("--ransac_thresh", type=float, default=ransac_thresh, help=ransac_help)
+    p.add_argument("--threshold", type=float, default=None, help="CasP coarse threshold (default: matcher's)")
+    p.add_argument("--model", default=None, help="casp_lite | casp_full (default: matcher's)")
+    p.add_argument("--no_sift", dest="sift", action="store_false")
+    p.add_argument("--device", default=None)
+    return p

@@ -11,10 +11,7 @@ the estimate and by the ground truth (infinite on failure); AUC@3/5/10 px summar
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -22,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..utils.image import read_image
-from .common import CaspEval, SiftMatcher, auc, format_table, timed_match
+from .common import CaspEval, SiftMatcher, eval_parser, format_table, method_summary, timed_match, write_result
 
 logger = logging.getLogger("casp_hloc")
 
@@ -96,24 +93,14 @@ def main(data: Path, weights: str | None = None, resize_max: int = 640, json_pat
     summary = {}
     for m in methods:
         errs = [r[m.name]["error"] for r in per_pair]
-        a = auc(errs, THRESHOLDS)
-        summary[m.name] = {
-            **{f"auc@{t}": 100 * v for t, v in zip(THRESHOLDS, a)},
-            "mean_error_finite": float(np.mean([e for e in errs if np.isfinite(e)])) if any(np.isfinite(errs)) else None,
-            "failures": int(sum(not np.isfinite(e) for e in errs)),
-            "matches": float(np.mean([r[m.name]["matches"] for r in per_pair])) if per_pair else 0.0,
-            "inliers": float(np.mean([r[m.name]["inliers"] for r in per_pair])) if per_pair else 0.0,
-            "time": float(np.mean([r[m.name]["time"] for r in per_pair])) if per_pair else 0.0,
-            "fingerprint": m.fingerprint,
-        }
+        finite = [e for e in errs if np.isfinite(e)]
+        summary[m.name] = {**method_summary(per_pair, m, THRESHOLDS),
+                           "mean_error_finite": float(np.mean(finite)) if finite else None,
+                           "failures": len(errs) - len(finite)}
     result = {"data": str(data), "n_pairs": len(per_pair), "resize_max": resize_max, "weights": weights,
               "ransac_thresh": ransac_thresh, "methods": summary, "pairs": per_pair}
     if json_path is not None:
-        json_path = Path(json_path)
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = json_path.with_name(json_path.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2, default=lambda x: None if x != x else str(x)))
-        os.replace(tmp, json_path)
+        write_result(json_path, result)
     return result
 
 
@@ -127,17 +114,8 @@ def table(result: dict) -> str:
 
 
 def cli(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m casp_hloc.eval.homography", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--weights", default=None, help="path / weights-table name / 'random'; default: shipped")
-    p.add_argument("--resize_max", type=int, default=640)
-    p.add_argument("--json", dest="json_path", type=Path, default=None)
-    p.add_argument("--max_pairs", type=int, default=None)
-    p.add_argument("--ransac_thresh", type=float, default=3.0)
-    p.add_argument("--threshold", type=float, default=None, help="CasP coarse threshold (default: matcher's)")
-    p.add_argument("--model", default=None, help="casp_lite | casp_full (default: matcher's)")
-    p.add_argument("--no_sift", dest="sift", action="store_false")
-    p.add_argument("--device", default=None)
+    p = eval_parser("python -m casp_hloc.eval.homography", __doc__.split("\n\n")[0], 3.0,
+                    "RANSAC reprojection threshold in original-image pixels")
     args = p.parse_args(argv)
     print(table(main(**vars(args))))
 

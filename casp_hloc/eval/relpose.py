@@ -10,10 +10,7 @@ error) in degrees (180 on failure), summarised by AUC@5/10/20. SIFT runs in the 
 """
 from __future__ import annotations
 
-import argparse
-import json
 import logging
-import os
 from pathlib import Path
 
 import cv2
@@ -21,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..utils.image import read_image
-from .common import CaspEval, SiftMatcher, auc, format_table, timed_match
+from .common import CaspEval, SiftMatcher, eval_parser, format_table, method_summary, timed_match, write_result
 
 logger = logging.getLogger("casp_hloc")
 
@@ -116,23 +113,12 @@ def main(data: Path, weights: str | None = None, resize_max: int = 640, json_pat
     summary = {}
     for m in methods:
         errs = [r[m.name]["error"] for r in per_pair]
-        a = auc(errs, THRESHOLDS)
-        summary[m.name] = {
-            **{f"auc@{t}": 100 * v for t, v in zip(THRESHOLDS, a)},
-            "median_error": float(np.median(errs)) if errs else None,
-            "matches": float(np.mean([r[m.name]["matches"] for r in per_pair])) if per_pair else 0.0,
-            "inliers": float(np.mean([r[m.name]["inliers"] for r in per_pair])) if per_pair else 0.0,
-            "time": float(np.mean([r[m.name]["time"] for r in per_pair])) if per_pair else 0.0,
-            "fingerprint": m.fingerprint,
-        }
+        summary[m.name] = {**method_summary(per_pair, m, THRESHOLDS),
+                           "median_error": float(np.median(errs)) if errs else None}
     result = {"data": str(data), "n_pairs": len(per_pair), "resize_max": resize_max, "weights": weights,
               "ransac_thresh": ransac_thresh, "methods": summary, "pairs": per_pair}
     if json_path is not None:
-        json_path = Path(json_path)
-        json_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = json_path.with_name(json_path.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, json_path)
+        write_result(json_path, result)
     return result
 
 
@@ -145,17 +131,8 @@ def table(result: dict) -> str:
 
 
 def cli(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m casp_hloc.eval.relpose", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--weights", default=None, help="path / weights-table name / 'random'; default: shipped")
-    p.add_argument("--resize_max", type=int, default=640)
-    p.add_argument("--json", dest="json_path", type=Path, default=None)
-    p.add_argument("--max_pairs", type=int, default=None)
-    p.add_argument("--ransac_thresh", type=float, default=0.5, help="pixels (divided by the mean focal)")
-    p.add_argument("--threshold", type=float, default=None, help="CasP coarse threshold (default: matcher's)")
-    p.add_argument("--model", default=None)
-    p.add_argument("--no_sift", dest="sift", action="store_false")
-    p.add_argument("--device", default=None)
+    p = eval_parser("python -m casp_hloc.eval.relpose", __doc__.split("\n\n")[0], 0.5,
+                    "pixels (divided by the mean focal)")
     args = p.parse_args(argv)
     print(table(main(**vars(args))))
 
