@@ -129,3 +129,36 @@ def test_sigterm_saves_and_exits(photos, tmp_path):
     ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
     assert ck["step"] >= 1
     assert (run / "latest_fp16.pth").exists()
+
+
+def test_init_weights_starts_a_fresh_run_from_weights(photos, tmp_path):
+    conf = merge(default_conf, TINY)
+    first = main(conf, photos, tmp_path / "a", max_steps=2, num_threads=1)
+    w = export(first, tmp_path / "w.pth")
+    # a new run from those weights: step 0, the exported (fp16) values, its own optimizer
+    out = main(conf, photos, tmp_path / "b", max_steps=0, init_weights=w, num_threads=1)
+    ck = torch.load(out, map_location="cpu", weights_only=False)
+    assert ck["step"] == 0 and not ck["optimizer"]["state"]
+    sd = torch.load(w, map_location="cpu")
+    for k, v in ck["model"].items():
+        torch.testing.assert_close(v, sd[k].to(v.dtype), rtol=0, atol=0, msg=k)
+    assert json.loads((tmp_path / "b" / "conf.json").read_text())["init_weights"] == str(w)
+    # and it trains on from there
+    out = main(conf, photos, tmp_path / "b", max_steps=1, resume=True, num_threads=1)
+    assert torch.load(out, map_location="cpu", weights_only=False)["step"] == 1
+
+
+def test_worker_processes_give_the_in_process_batches(photos):
+    from casp_hloc.train.trainer import build_dataset, step_batches
+
+    conf = merge(default_conf, {**TINY, "max_steps": 4})
+    ds = build_dataset(conf, photos)
+    inline = list(step_batches(ds, conf, 1))
+    workers = list(step_batches(ds, merge(conf, {"num_workers": 2}), 1))
+    assert len(inline) == len(workers) == 3
+    for (b0, s0), (b1, s1) in zip(inline, workers):
+        torch.testing.assert_close(b0["image0"], b1["image0"], rtol=0, atol=0)
+        torch.testing.assert_close(b0["image1"], b1["image1"], rtol=0, atol=0)
+        assert s0.keys() == s1.keys()
+        for k in s0:
+            torch.testing.assert_close(s0[k], s1[k], rtol=0, atol=0, msg=k)

@@ -42,6 +42,7 @@ default_conf = {
     "weight_decay": 0.05,
     "grad_clip": 1.0,
     "max_fine": 128,  # GT coarse matches per pair sent to the fine stage
+    "num_workers": 0,  # data worker processes (0: in the training process); any value gives the same batches
     "loss": dict(loss_defaults),
     "seed": 0,
     "amp": "bf16",  # CUDA only: "bf16" | "fp16" | None
@@ -58,7 +59,8 @@ confs = {
     # same data, bigger crops and batches for one GPU
     "lite_homography_gpu": {"model": "casp_lite", "batch_size": 8,
                             "homography": {"size": (480, 480)}, "lr": 1e-3, "warmup_steps": 300,
-                            "max_steps": 20000, "max_fine": 512, "checkpoint_every_s": 120.0},
+                            "max_steps": 20000, "max_fine": 512, "checkpoint_every_s": 120.0,
+                            "num_workers": 8},
     "lite_megadepth": {"model": "casp_lite", "dataset": "megadepth", "batch_size": 2, "lr": 5e-4,
                        "max_steps": 100000, "max_fine": 256},
 }
@@ -107,6 +109,35 @@ def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
     return out
 
 
+class StepBatches(torch.utils.data.Dataset):
+    """Item ``k`` = the batch and supervision of training step ``first_step + k``: a pure function
+    of the step, so worker processes produce exactly the batches of the in-process loop."""
+
+    def __init__(self, dataset, conf: dict, first_step: int):
+        self.dataset, self.conf, self.first_step = dataset, conf, first_step
+
+    def __len__(self) -> int:
+        return max(0, self.conf["max_steps"] - self.first_step)
+
+    def __getitem__(self, k: int) -> tuple[dict, dict]:
+        step = self.first_step + k
+        c = self.conf
+        batch = collate([self.dataset[i] for i in batch_indices(step, len(self.dataset), c["batch_size"], c["seed"])])
+        spv = supervision.build(batch["samples"], self.dataset.size, c["max_fine"],
+                                np.random.default_rng([c["seed"], step]))
+        return batch, spv
+
+
+def step_batches(dataset, conf: dict, first_step: int):
+    """Iterator over ``(batch, spv)`` from ``first_step`` on, with ``conf['num_workers']`` workers."""
+    items = StepBatches(dataset, conf, first_step)
+    if not conf["num_workers"]:
+        return (items[k] for k in range(len(items)))
+    loader = torch.utils.data.DataLoader(items, batch_size=None, shuffle=False, num_workers=conf["num_workers"],
+                                         prefetch_factor=4, persistent_workers=False)
+    return iter(loader)
+
+
 def _set_seeds(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -140,11 +171,13 @@ def export(checkpoint: Path, output: Path) -> Path:
 def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None = None,
          time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
          overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
-         export_path: Path | None = None) -> Path:
+         export_path: Path | None = None, init_weights: str | Path | None = None) -> Path:
     """Train (or resume) a CasP model; returns the path of the last checkpoint (``run_dir/last.pt``).
 
     ``time_budget`` (seconds of this call) stops cleanly at the deadline and saves; ``max_steps``
-    overrides the conf's step count; ``export_path`` writes the fp16 state_dict at the end.
+    overrides the conf's step count; ``export_path`` writes the fp16 state_dict at the end;
+    ``init_weights`` (a weights file or a name of the weights table) starts a new run from those
+    weights with a fresh optimizer and schedule (fine-tuning; ignored when resuming).
     """
     conf = merge(default_conf, conf)
     if max_steps is not None:
@@ -162,6 +195,17 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     model = build_model(conf).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
     step = 0
+    resuming = resume and ckpt_path.exists()
+    if init_weights is not None and not resuming:
+        from ..weights import infer_model_name, load_state_dict, resolve_weights
+
+        path, _ = resolve_weights(str(init_weights))
+        sd = load_state_dict(path)
+        if infer_model_name(sd) != conf["model"] and not conf["model_overrides"]:
+            raise ValueError(f"init_weights {path} hold a {infer_model_name(sd)} model, the conf trains "
+                             f"{conf['model']}")
+        model.load_state_dict(sd)
+        logger.info("Initialised the model from %s", path)
     if ckpt_path.exists() and not (resume or overwrite):
         raise FileExistsError(f"{ckpt_path} exists: pass resume=True (--resume) or overwrite=True (--overwrite)")
     if resume and not ckpt_path.exists():
@@ -184,7 +228,8 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
         logger.info("Resumed %s at step %d", ckpt_path, step)
-    conf_path.write_text(json.dumps(conf, indent=2, default=str))
+    conf_path.write_text(json.dumps({**conf, "init_weights": None if init_weights is None else str(init_weights)},
+                                    indent=2, default=str))
 
     dataset = build_dataset(conf, Path(data_dir), scene_info_dir)
     logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
@@ -211,6 +256,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     if threading.current_thread() is threading.main_thread():  # SIGTERM: finish the step, save, exit
         old_handler = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
     pbar = tqdm(total=conf["max_steps"], initial=step, desc="train", mininterval=5.0)
+    batches = step_batches(dataset, conf, step)
     try:
         while step < conf["max_steps"]:
             if stop["signal"] is not None:
@@ -222,10 +268,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
                 logger.info("Time budget of %.0f s reached at step %d", time_budget, step)
                 break
             t0 = time.time()
-            idx = batch_indices(step, len(dataset), conf["batch_size"], conf["seed"])
-            batch = collate([dataset[i] for i in idx])
-            spv = supervision.build(batch["samples"], dataset.size, conf["max_fine"],
-                                    np.random.default_rng([conf["seed"], step]))
+            batch, spv = next(batches)
             data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
                     "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
                     "spv_coarse_indices": spv["spv_coarse_indices"].to(dev)}
