@@ -98,7 +98,8 @@ def test_presets_are_valid():
         merge(default_conf, c)
 
 
-@pytest.mark.parametrize("module", ["casp_hloc.train", "casp_hloc.eval.homography", "casp_hloc.eval.relpose"])
+@pytest.mark.parametrize("module", ["casp_hloc.train", "casp_hloc.train.photos", "casp_hloc.eval.homography",
+                                    "casp_hloc.eval.relpose"])
 def test_cli_help(module):
     r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
