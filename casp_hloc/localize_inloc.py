@@ -26,24 +26,21 @@ queries are absent and listed), ``<results>_logs.pkl`` and ``<results>_summary.j
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
-import pickle
 import time
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from . import colmap
-from .conf import merge, parse_overrides, to_json
+from .conf import merge, to_json
 from .datasets.inloc import alignment_file, query_camera, read_alignment, read_xyzcut, scan_file
 from .utils import h5
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
-from .utils.poses import write_poses
+from .utils.localization import previous_run_done, run_cli, write_outputs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -61,8 +58,6 @@ confs = {
 # the RANSAC threshold scaled with the image size (48 px * 400 / 4032 ~ 5 px)
 confs["small_images"] = merge(confs["default"], {"ransac": {"max_error": 6.0}, "skip_matches": 10})
 
-STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
-            "too_few_inliers")
 
 
 def lift_keypoints(xyz: np.ndarray, keypoints: np.ndarray, image_size: tuple[int, int] | None = None
@@ -173,19 +168,10 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                     (features, "features file"), (matches, "matches file")):
         if not Path(p).exists():
             raise FileNotFoundError(f"The {what} does not exist: {p}")
-    summary_path = Path(f"{results}_summary.json")
-    logs_path = Path(f"{results}_logs.pkl")
     inputs = {"dataset_dir": str(dataset_dir), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
-    if summary_path.exists() and results.exists() and not overwrite:
-        old = json.loads(summary_path.read_text())
-        if old.get("conf") != json.loads(to_json(conf)):
-            raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
-                             "overwrite=True / --overwrite to replace it")
-        if old.get("inputs") == inputs:
-            logger.info("Localization already done in %s (same conf and inputs); skipping.",
-                        results)
-            return results
+    if previous_run_done(results, conf, inputs, overwrite):
+        return results
     logger.info("InLoc localization conf: %s", to_json(conf))
     t0 = time.perf_counter()
     ret = parse_retrieval(retrieval)
@@ -193,7 +179,6 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
         raise ValueError(f"No queries in {retrieval}")
     cache = _ScanCache(dataset_dir)
     poses, logs = {}, {}
-    status_count: Counter = Counter()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
@@ -228,25 +213,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                         status = "localized"
                         poses[q] = (pnp["qvec"], pnp["t"])
             log["status"] = status
-            status_count[status] += 1
             logs[q] = log
-    n = len(ret)
-    failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
-    logger.info("Localized %d / %d queries (%.1f%%); failures: %s", len(poses), n,
-                100.0 * len(poses) / n,
-                {k: v for k, v in status_count.items() if k != "localized"} or "none")
-    write_poses(results, poses, prepend_camera_name=False)
-    tmp = logs_path.with_name(logs_path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
-    os.replace(tmp, logs_path)
-    summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
-               "num_localized": len(poses), "status_counts": {s: status_count[s] for s in STATUSES},
-               "failed": failed, "time_s": time.perf_counter() - t0}
-    tmp = summary_path.with_name(summary_path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, summary_path)
-    return results
+    return write_outputs(results, poses, logs, conf, inputs, t0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -272,12 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    args = vars(build_parser().parse_args(argv))
-    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
-    out = main(conf=conf, **args)
-    s = json.loads(Path(f"{out}_summary.json").read_text())
-    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
-    return out
+    return run_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

@@ -23,22 +23,18 @@ intrinsics are COLMAP's (as in hloc's query lists).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
-import pickle
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from . import colmap
-from .conf import merge, parse_overrides, to_json
+from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_list, parse_retrieval
-from .utils.poses import write_poses
+from .utils.localization import previous_run_done, run_cli, write_outputs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -55,8 +51,6 @@ confs["aachen"] = merge(confs["default"], {})
 confs["aachen_covis"] = merge(confs["default"], {"covisibility_clustering": True})
 confs["inloc"] = merge(confs["default"], {"ransac": {"max_error": 48.0}})
 
-STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
-            "too_few_inliers")
 
 
 def _clusters(model: colmap.SfMModel, image_ids: list[int]) -> list[list[int]]:
@@ -150,17 +144,13 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     if min_num_inliers is not None:
         conf["min_num_inliers"] = int(min_num_inliers)
     results = Path(results)
-    summary_path = Path(f"{results}_summary.json")
-    logs_path = Path(f"{results}_logs.pkl")
+    inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
+              "features": str(features), "matches": str(matches)}
     for p, what in ((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
                     (features, "features file"), (matches, "matches file")):
         if not Path(p).exists():
             raise FileNotFoundError(f"The {what} does not exist: {p}")
-    if summary_path.exists() and results.exists() and not overwrite:
-        old = json.loads(summary_path.read_text())
-        if old.get("conf") != json.loads(to_json(conf)):
-            raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
-                             "overwrite=True / --overwrite to replace it")
+    previous_run_done(results, conf, inputs, overwrite, skip_same=False)  # localizing again is cheap
     logger.info("Localization conf: %s", to_json(conf))
     t0 = time.perf_counter()
     query_list = parse_image_list(queries) if isinstance(queries, (str, Path)) else list(queries)
@@ -173,7 +163,6 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
                 reference_sfm, len(model.images), len(model.point3D_ids))
 
     poses, logs = {}, {}
-    status_count: Counter = Counter()
     missing_db: set = set()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
@@ -210,33 +199,13 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
                     status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
                     log.update(lg)
             log["status"] = status
-            status_count[status] += 1
             if status == "localized":
                 poses[qname] = (log["PnP_ret"]["qvec"], log["PnP_ret"]["t"])
             logs[qname] = log
     if missing_db:
         logger.warning("%d retrieved image(s) are not in the model, e.g. %s", len(missing_db),
                        sorted(missing_db)[:3])
-    n_loc = status_count["localized"]
-    failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
-    logger.info("Localized %d / %d queries (%.1f%%); failures: %s", n_loc, len(query_list),
-                100.0 * n_loc / len(query_list),
-                {k: v for k, v in status_count.items() if k != "localized"} or "none")
-    write_poses(results, poses, prepend_camera_name=prepend_camera_name)
-    tmp = logs_path.with_name(logs_path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"features": str(features), "matches": str(matches),
-                     "retrieval": str(retrieval), "conf": conf, "loc": logs}, f)
-    os.replace(tmp, logs_path)
-    summary = {"conf": json.loads(to_json(conf)), "num_queries": len(query_list),
-               "num_localized": n_loc, "status_counts": {s: status_count[s] for s in STATUSES},
-               "failed": failed, "time_s": time.perf_counter() - t0,
-               "inputs": {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
-                          "features": str(features), "matches": str(matches)}}
-    tmp = summary_path.with_name(summary_path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, summary_path)
-    return results
+    return write_outputs(results, poses, logs, conf, inputs, t0, prepend_camera_name)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -264,12 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    args = vars(build_parser().parse_args(argv))
-    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
-    out = main(conf=conf, **args)
-    s = json.loads(Path(f"{out}_summary.json").read_text())
-    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
-    return out
+    return run_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

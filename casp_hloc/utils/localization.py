@@ -1,0 +1,77 @@
+"""What the localizers (:mod:`casp_hloc.localize_sfm`, :mod:`casp_hloc.localize_inloc`) share:
+query statuses, the check of an earlier run, the outputs beside the poses file
+(``<results>_logs.pkl`` in hloc's layout, ``<results>_summary.json``) and the CLI tail."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import pickle
+import time
+from collections import Counter
+from pathlib import Path
+
+from ..conf import merge, parse_overrides, to_json
+from .poses import write_poses
+
+logger = logging.getLogger("casp_hloc")
+
+STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
+            "too_few_inliers")
+
+
+def side_files(results: Path) -> tuple[Path, Path]:
+    """``(summary json, logs pickle)`` written beside the poses file ``results``."""
+    return Path(f"{results}_summary.json"), Path(f"{results}_logs.pkl")
+
+
+def previous_run_done(results: Path, conf: dict, inputs: dict, overwrite: bool, skip_same: bool = True) -> bool:
+    """True when ``results`` exists from a run with the same conf and inputs and ``skip_same``
+    (nothing to do); raises when it was made with another conf, unless ``overwrite``."""
+    summary_path, _ = side_files(results)
+    if overwrite or not (summary_path.exists() and Path(results).exists()):
+        return False
+    old = json.loads(summary_path.read_text())
+    if old.get("conf") != json.loads(to_json(conf)):
+        raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
+                         "overwrite=True / --overwrite to replace it")
+    if skip_same and old.get("inputs") == inputs:
+        logger.info("Localization already done in %s (same conf and inputs); skipping.", results)
+        return True
+    return False
+
+
+def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: dict, t0: float,
+                  prepend_camera_name: bool = False) -> Path:
+    """Write the poses file, the per-query logs and the summary (each atomically); log the
+    counts per status. ``logs`` maps each query to a dict with its ``status``."""
+    results = Path(results)
+    summary_path, logs_path = side_files(results)
+    counts = Counter(lg["status"] for lg in logs.values())
+    n = len(logs)
+    failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
+    logger.info("Localized %d / %d queries (%.1f%%); failures: %s", counts["localized"], n,
+                100.0 * counts["localized"] / max(n, 1),
+                {k: v for k, v in counts.items() if k != "localized"} or "none")
+    write_poses(results, poses, prepend_camera_name=prepend_camera_name)
+    tmp = logs_path.with_name(logs_path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
+    os.replace(tmp, logs_path)
+    summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
+               "num_localized": counts["localized"], "status_counts": {s: counts[s] for s in STATUSES},
+               "failed": failed, "time_s": time.perf_counter() - t0}
+    tmp = summary_path.with_name(summary_path.name + ".tmp")
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, summary_path)
+    return results
+
+
+def run_cli(parser, main, confs: dict, argv=None) -> Path:
+    """Parse, merge ``--conf`` with trailing overrides, run ``main`` and print the count."""
+    args = vars(parser.parse_args(argv))
+    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
+    out = main(conf=conf, **args)
+    s = json.loads(side_files(out)[0].read_text())
+    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
+    return out
