@@ -30,8 +30,8 @@ class WeightsEntry:
 WEIGHTS: dict[str, WeightsEntry] = {
     # project-trained lite model, shipped inside the package (see weights/README.md)
     "casp_hloc_lite": WeightsEntry(
-        "casp_hloc_lite_v1_fp16.pth",
-        "fdd7a3d51ffbf37cc2d753f72acb02c2acdbfc2b79b23b90b966a7ed495c2c63", "casp_lite",
+        "casp_hloc_lite_v2_fp16.pth",
+        "a512ffe0cf54473fa5dcc079394391a08f17c939eed7560ac623632abb74277f", "casp_lite",
         "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing",
         preliminary=True),
     # official checkpoints (full model), distributed by the CasP authors through their demo only
