@@ -13,7 +13,6 @@ from casp_hloc.eval.common import auc
 
 from test_train_data import texture
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "homography_cmp_homogr"
 
 
 def make_pairs(root: Path, H: np.ndarray, size=(471, 313)) -> Path:
@@ -81,8 +80,7 @@ def test_homography_eval_bad_input(tmp_path):
 
 @pytest.mark.shared
 @pytest.mark.slow
-def test_homography_eval_shared_sift():
-    if not SHARED.exists():
-        pytest.skip("shared data absent")
-    res = homography.main(SHARED, weights="random", threshold=0.0, resize_max=320, max_pairs=2)
+def test_homography_eval_shared_sift(shared_dir):
+    res = homography.main(shared_dir / "data" / "homography_cmp_homogr", weights="random",
+                          threshold=0.0, resize_max=320, max_pairs=2)
     assert res["n_pairs"] == 2 and "sift" in res["methods"]

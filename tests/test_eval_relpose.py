@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -13,7 +12,6 @@ from casp_hloc.eval import relpose
 
 from test_train_data import texture
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "relpose_scannet_superglue_samples"
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
 
 
@@ -60,8 +58,7 @@ def test_relpose_main_and_bad_input(tmp_path):
 
 @pytest.mark.shared
 @pytest.mark.slow
-def test_relpose_shared_runs():
-    if not SHARED.exists():
-        pytest.skip("shared data absent")
-    res = relpose.main(SHARED, weights="random", threshold=0.0, resize_max=320, max_pairs=1)
+def test_relpose_shared_runs(shared_dir):
+    res = relpose.main(shared_dir / "data" / "relpose_scannet_superglue_samples", weights="random",
+                       threshold=0.0, resize_max=320, max_pairs=1)
     assert res["n_pairs"] == 1

@@ -135,6 +135,12 @@ def write_result(json_path: Path, result: dict) -> Path:
     return json_path
 
 
+def result_table(result: dict, columns: list[tuple[str, str, str]]) -> str:
+    """The printed table of an evaluation result: a title line, then one row per method."""
+    rows = [{"method": k, **v} for k, v in result["methods"].items()]
+    return f"{result['data']} ({result['n_pairs']} pairs)\n" + format_table(rows, [("method", "method", "{}")] + columns)
+
+
 def eval_parser(prog: str, description: str, ransac_thresh: float, ransac_help: str) -> argparse.ArgumentParser:
     """The evaluation CLIs' shared flags (keywords of their ``main``)."""
     p = argparse.ArgumentParser(prog=prog, description=description)

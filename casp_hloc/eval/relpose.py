@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..utils.image import read_image
-from .common import CaspEval, SiftMatcher, eval_parser, format_table, method_summary, timed_match, write_result
+from .common import CaspEval, SiftMatcher, eval_parser, method_summary, result_table, timed_match, write_result
 
 logger = logging.getLogger("casp_hloc")
 
@@ -123,11 +123,10 @@ def main(data: Path, weights: str | None = None, resize_max: int = 640, json_pat
 
 
 def table(result: dict) -> str:
-    rows = [{"method": k, **v} for k, v in result["methods"].items()]
-    cols = [("method", "method", "{}"), ("auc@5", "AUC@5", "{:.1f}"), ("auc@10", "AUC@10", "{:.1f}"),
-            ("auc@20", "AUC@20", "{:.1f}"), ("median_error", "median err (deg)", "{:.1f}"),
-            ("matches", "matches", "{:.0f}"), ("inliers", "inliers", "{:.0f}"), ("time", "s/pair", "{:.3f}")]
-    return f"{result['data']} ({result['n_pairs']} pairs)\n" + format_table(rows, cols)
+    return result_table(result, [
+        ("auc@5", "AUC@5", "{:.1f}"), ("auc@10", "AUC@10", "{:.1f}"),
+        ("auc@20", "AUC@20", "{:.1f}"), ("median_error", "median err (deg)", "{:.1f}"),
+        ("matches", "matches", "{:.0f}"), ("inliers", "inliers", "{:.0f}"), ("time", "s/pair", "{:.3f}")])
 
 
 def cli(argv=None) -> None:

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
-from ..conf import fingerprint, to_json
+from ..conf import fingerprint, merge, parse_overrides, to_json
 from ..evaluate import THRESHOLDS, evaluate
 from ..utils.poses import read_poses
 
@@ -164,8 +164,6 @@ def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_co
 def run_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
     """Parse ``argv``, fold trailing ``key=value`` overrides into the resolved preset, run
     ``main`` and print the summary."""
-    from ..conf import merge, parse_overrides
-
     args = vars(parser.parse_args(argv))
     overrides = parse_overrides(args.pop("overrides"))
     if overrides:

@@ -2,7 +2,7 @@
 
 Two sources, both freely licensed (see the model card, ``casp_hloc/weights/README.md``):
 
-- ``--photos_cc``: a folder with ``images/`` (``../shared/data/train_photos_cc``), copied as is;
+- ``--photos_cc``: a folder with ``images/`` (the project's ``train_photos_cc`` reference data), copied as is;
 - ``--debian_list``: a ``debian_photos.tsv`` (``package version path width height bytes license``,
   ``#`` comments) naming photographs inside Debian packages. The packages are read from
   ``--deb_dir`` (``*.deb`` files; ``--download`` fetches the missing ones with ``apt-get download``),
@@ -80,7 +80,7 @@ def main(out: Path, photos_cc: Path | None = None, debian_list: Path | None = No
     if photos_cc is not None:
         src = Path(photos_cc) / "images"
         if not src.is_dir():
-            raise FileNotFoundError(f"{photos_cc} has no images/ folder (expected ../shared/data/train_photos_cc)")
+            raise FileNotFoundError(f"{photos_cc} has no images/ folder (expected the train_photos_cc layout: images/, manifest.csv, debian_photos.tsv)")
         for f in sorted(src.iterdir()):
             if f.suffix.lower() in IMAGE_SUFFIXES and not (out / f.name).exists():
                 tmp = out / (f.name + ".tmp")

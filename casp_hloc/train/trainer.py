@@ -195,14 +195,14 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     model = build_model(conf).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
     step = 0
-    resuming = resume and ckpt_path.exists()
-    if init_weights is not None and not resuming:
+    if init_weights is not None and not (resume and ckpt_path.exists()):
         from ..weights import infer_model_name, load_state_dict, resolve_weights
 
         path, _ = resolve_weights(str(init_weights))
         sd = load_state_dict(path)
-        if infer_model_name(sd) != conf["model"] and not conf["model_overrides"]:
-            raise ValueError(f"init_weights {path} hold a {infer_model_name(sd)} model, the conf trains "
+        held = infer_model_name(sd)
+        if held != conf["model"] and not conf["model_overrides"]:
+            raise ValueError(f"init_weights {path} hold a {held} model, the conf trains "
                              f"{conf['model']}")
         model.load_state_dict(sd)
         logger.info("Initialised the model from %s", path)
@@ -249,7 +249,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     log_f = open(run_dir / "log.jsonl", "a")
     last_ckpt_time, last_ckpt_step = time.time(), step
     acc: dict[str, list[float]] = {}
-    stopped_by_budget = stopped_by_signal = False
+    stopped_by_budget = False
     model.train()
     stop = {"signal": None}
     old_handler = None
@@ -261,7 +261,6 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
         while step < conf["max_steps"]:
             if stop["signal"] is not None:
                 logger.warning("SIGTERM received: stopping at step %d", step)
-                stopped_by_signal = True
                 break
             if time_budget is not None and time.time() - start_time > time_budget:
                 stopped_by_budget = True
@@ -324,6 +323,6 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     save()
     if export_path is not None:
         export(ckpt_path, Path(export_path))
-    if not (stopped_by_budget or stopped_by_signal):
+    if not (stopped_by_budget or stop["signal"] is not None):
         logger.info("Finished %d steps", step)
     return ckpt_path
