@@ -163,3 +163,50 @@ def test_worker_processes_give_the_in_process_batches(photos):
         assert s0.keys() == s1.keys()
         for k in s0:
             torch.testing.assert_close(s0[k], s1[k], rtol=0, atol=0, msg=k)
+
+
+def _lrs(run):
+    return [json.loads(line)["lr"] for line in (run / "log.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("mode", ["continue", "restart"])
+def test_extending_max_steps_on_resume(photos, tmp_path, mode):
+    from casp_hloc.train.trainer import lr_at
+
+    conf = merge(default_conf, {**TINY, "lr": 1e-3, "min_lr_ratio": 0.1})
+    run = tmp_path / mode
+    main(conf, photos, run, max_steps=4, num_threads=1)
+    before = _lrs(run)
+    assert before[-1] < 0.5e-3  # well down the cosine at step 3 of 4
+    main(conf, photos, run, max_steps=7, resume=True, num_threads=1, lr_on_extend=mode)
+    after = _lrs(run)[4:]
+    assert len(after) == 3
+    if mode == "continue":  # from where it stopped, decaying towards the floor at step 7, no jump
+        assert after[0] == pytest.approx(before[-1]) and np.all(np.diff(after) < 0) and after[-1] > 1e-4
+    else:  # the whole schedule re-evaluated over 7 steps: the rate jumps back up
+        assert after == pytest.approx([lr_at(s, merge(conf, {"max_steps": 7})) for s in (4, 5, 6)])
+        assert after[0] > 1.5 * before[-1]
+
+
+def test_continued_segment_decays_from_the_stopping_rate(photos, tmp_path):
+    from casp_hloc.train.trainer import lr_at
+
+    conf = merge(default_conf, {**TINY, "lr": 1e-3, "min_lr_ratio": 0.1})
+    run = tmp_path / "r"
+    main(conf, photos, run, max_steps=3, num_threads=1)
+    # make it a 10-step run stopped at step 3 (as a time budget would), then extend it to 12
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    ck["conf"]["max_steps"] = 10
+    torch.save(ck, run / "last.pt")
+    stopped = lr_at(2, merge(conf, {"max_steps": 10}))
+    main(merge(conf, {"max_steps": 10}), photos, run, max_steps=12, resume=True, num_threads=1)
+    lrs = _lrs(run)[3:]
+    assert len(lrs) == 9
+    assert lrs[0] == pytest.approx(stopped) and np.all(np.diff(lrs) < 0) and lrs[-1] > 1e-4
+    assert lr_at(12, merge(conf, {"max_steps": 12}), {"start_step": 3, "start_lr": stopped}) == pytest.approx(1e-4)
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert ck["lr_segment"] == {"start_step": 3, "start_lr": pytest.approx(stopped)}
+    # resuming again with the same horizon keeps that segment: same rates as an uninterrupted continuation
+    main(merge(conf, {"max_steps": 12}), photos, run, max_steps=14, resume=True, num_threads=1,
+         lr_on_extend="continue")
+    assert len(_lrs(run)) == 14

@@ -23,6 +23,9 @@ def cli(argv=None) -> None:
     p.add_argument("--export_path", type=Path, default=None, help="write fp16 weights here at the end")
     p.add_argument("--init_weights", default=None,
                    help="start from these weights (file or weights-table name) with a fresh optimizer")
+    p.add_argument("--lr_on_extend", choices=["continue", "restart"], default="continue",
+                   help="a resumed run with a larger --max_steps: decay from the current lr (continue) "
+                        "or recompute warm-up + cosine over the new horizon (restart)")
     p.add_argument("--export_checkpoint", type=Path, default=None,
                    help="only export this checkpoint to --export_path (no training)")
     p.add_argument("overrides", nargs="*", help="conf overrides key.sub=value, e.g. lr=5e-4 homography.size=[320,320]")
@@ -38,7 +41,7 @@ def cli(argv=None) -> None:
     out = main(conf, args.data_dir, args.run_dir, scene_info_dir=args.scene_info_dir,
                time_budget=args.time_budget, max_steps=args.max_steps, resume=args.resume,
                overwrite=args.overwrite, device=args.device, num_threads=args.num_threads,
-               export_path=args.export_path, init_weights=args.init_weights)
+               export_path=args.export_path, init_weights=args.init_weights, lr_on_extend=args.lr_on_extend)
     print(out)
 
 

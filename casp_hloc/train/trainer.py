@@ -66,13 +66,22 @@ confs = {
 }
 
 
-def lr_at(step: int, conf: dict) -> float:
-    """Linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``max_steps``."""
+def lr_at(step: int, conf: dict, segment: dict | None = None) -> float:
+    """Linear warm-up then cosine decay to ``min_lr_ratio * lr`` at ``max_steps``.
+
+    ``segment`` ``{"start_step": s, "start_lr": l}`` (set when a resumed run extends ``max_steps``)
+    replaces that by a cosine from ``l`` at step ``s`` down to the same floor at ``max_steps``, so an
+    extension continues at the learning rate it stopped at instead of jumping back up.
+    """
     base, warm, total = conf["lr"], max(1, conf["warmup_steps"]), max(1, conf["max_steps"])
+    lo = base * conf["min_lr_ratio"]
+    if segment is not None:
+        s0, top = int(segment["start_step"]), float(segment["start_lr"])
+        t = min(1.0, max(0.0, (step - s0) / max(1, total - s0)))
+        return lo + 0.5 * (top - lo) * (1 + math.cos(math.pi * t))
     if step < warm:
         return base * (step + 1) / warm
     t = min(1.0, (step - warm) / max(1, total - warm))
-    lo = base * conf["min_lr_ratio"]
     return lo + 0.5 * (base - lo) * (1 + math.cos(math.pi * t))
 
 
@@ -171,14 +180,20 @@ def export(checkpoint: Path, output: Path) -> Path:
 def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None = None,
          time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
          overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
-         export_path: Path | None = None, init_weights: str | Path | None = None) -> Path:
+         export_path: Path | None = None, init_weights: str | Path | None = None,
+         lr_on_extend: str = "continue") -> Path:
     """Train (or resume) a CasP model; returns the path of the last checkpoint (``run_dir/last.pt``).
 
     ``time_budget`` (seconds of this call) stops cleanly at the deadline and saves; ``max_steps``
     overrides the conf's step count; ``export_path`` writes the fp16 state_dict at the end;
     ``init_weights`` (a weights file or a name of the weights table) starts a new run from those
     weights with a fresh optimizer and schedule (fine-tuning; ignored when resuming).
+    ``lr_on_extend`` says what a resumed run whose ``max_steps`` grew does with the learning rate:
+    ``"continue"`` decays from the rate it stopped at to the floor at the new ``max_steps``;
+    ``"restart"`` re-evaluates the whole warm-up + cosine over the new horizon (the rate jumps up).
     """
+    if lr_on_extend not in ("continue", "restart"):
+        raise ValueError(f"lr_on_extend must be 'continue' or 'restart', not {lr_on_extend!r}")
     conf = merge(default_conf, conf)
     if max_steps is not None:
         conf["max_steps"] = int(max_steps)
@@ -195,6 +210,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     model = build_model(conf).to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
     step = 0
+    segment = None  # lr schedule segment of an extended run (see lr_at)
     if init_weights is not None and not (resume and ckpt_path.exists()):
         from ..weights import infer_model_name, load_state_dict, resolve_weights
 
@@ -224,6 +240,15 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         step = int(ckpt["step"])
+        segment = ckpt.get("lr_segment")
+        old_max = int(ckpt["conf"]["max_steps"])
+        if conf["max_steps"] > old_max and step > 0 and lr_on_extend == "continue":
+            stopped_at = lr_at(step - 1, ckpt["conf"], segment)
+            segment = {"start_step": step, "start_lr": stopped_at}
+            logger.info("max_steps %d -> %d: the lr decays from %.3g (where it stopped) to the floor",
+                        old_max, conf["max_steps"], stopped_at)
+        elif conf["max_steps"] != old_max and lr_on_extend == "restart":
+            segment = None
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
         random.setstate(ckpt["rng"]["python"])
@@ -239,6 +264,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
 
     def save() -> None:
         _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "conf": conf,
+                      "lr_segment": segment,
                       "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                               "python": random.getstate()}}, ckpt_path)
         _atomic_save(fp16_state_dict(model), run_dir / "latest_fp16.pth")
@@ -271,7 +297,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
                     "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
                     "spv_coarse_indices": spv["spv_coarse_indices"].to(dev)}
-            lr = lr_at(step, conf)
+            lr = lr_at(step, conf, segment)
             for g in opt.param_groups:
                 g["lr"] = lr
             with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
