@@ -210,3 +210,16 @@ def test_continued_segment_decays_from_the_stopping_rate(photos, tmp_path):
     main(merge(conf, {"max_steps": 12}), photos, run, max_steps=14, resume=True, num_threads=1,
          lr_on_extend="continue")
     assert len(_lrs(run)) == 14
+
+
+def test_cpu_bf16_autocast_trains(photos, tmp_path):
+    conf = merge(default_conf, {**TINY, "cpu_amp": "bf16"})
+    out = main(conf, photos, tmp_path / "bf16", max_steps=2, num_threads=1, device="cpu")
+    ck = torch.load(out, map_location="cpu", weights_only=False)
+    assert ck["step"] == 2 and all(v.dtype != torch.bfloat16 for v in ck["model"].values())
+    logs = _lrs(tmp_path / "bf16")
+    assert len(logs) == 2
+    rec = [json.loads(line) for line in (tmp_path / "bf16" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) and r["grad_norm"] > 0 for r in rec)
+    with pytest.raises(ValueError, match="cpu_amp"):
+        main(merge(conf, {"cpu_amp": "fp16"}), photos, tmp_path / "bad", max_steps=1, device="cpu")

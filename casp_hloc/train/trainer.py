@@ -46,6 +46,7 @@ default_conf = {
     "loss": dict(loss_defaults),
     "seed": 0,
     "amp": "bf16",  # CUDA only: "bf16" | "fp16" | None
+    "cpu_amp": None,  # CPU autocast: "bf16" pays off on CPUs with AMX / AVX512-BF16 (1.35x here), None: float32
     "log_every": 10,
     "checkpoint_every_s": 600.0,
     "checkpoint_every_steps": None,
@@ -259,7 +260,10 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     dataset = build_dataset(conf, Path(data_dir), scene_info_dir)
     logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
                 len(dataset), dev, conf["batch_size"], step, conf["max_steps"])
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(conf["amp"]) if dev.type == "cuda" else None
+    if conf["cpu_amp"] not in (None, "bf16"):
+        raise ValueError(f"cpu_amp must be None or 'bf16', not {conf['cpu_amp']!r}")
+    amp = conf["amp"] if dev.type == "cuda" else conf["cpu_amp"] if dev.type == "cpu" else None
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
     scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
 
     def save() -> None:
