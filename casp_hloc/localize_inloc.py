@@ -10,7 +10,8 @@ lifted to 3D by sampling the cutout's ``XYZcut`` (``<cutout>.mat``, scan frame) 
 falling back to the nearest pixel where a bilinear neighbour has no depth (NaN), and
 moved to the floor frame with the scan's ``P_after_GICP``
 (``database/alignments/<floor>/transformations/<bldg>_trans_<scan>.txt``, lines 8-11). The
-2D-3D correspondences of all cutouts are concatenated and COLMAP's LO-RANSAC P3P +
+2D-3D correspondences of all cutouts are concatenated (the lifting visits the cutouts in order, so
+each ``.mat`` is read once however many queries retrieved it) and COLMAP's LO-RANSAC P3P +
 refinement estimates ``cam_from_world`` with InLoc's query intrinsics
 (:func:`casp_hloc.datasets.inloc.query_camera`: SIMPLE_PINHOLE, f = 28/36 * max(W, H),
 principal point (W/2, H/2)).
@@ -28,7 +29,6 @@ from __future__ import annotations
 import argparse
 import logging
 import time
-from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -84,31 +84,6 @@ def lift_keypoints(xyz: np.ndarray, keypoints: np.ndarray, image_size: tuple[int
     return out, valid
 
 
-class _ScanCache:
-    """Small LRU cache of XYZcut arrays and alignment transforms (cutouts recur across queries)."""
-
-    def __init__(self, dataset_dir: Path, size: int = 64):
-        self.dataset_dir, self.size = dataset_dir, size
-        self.scans: OrderedDict[str, np.ndarray] = OrderedDict()
-        self.alignments: dict[Path, np.ndarray] = {}
-
-    def xyz(self, cutout: str) -> np.ndarray:
-        if cutout in self.scans:
-            self.scans.move_to_end(cutout)
-            return self.scans[cutout]
-        arr = read_xyzcut(scan_file(self.dataset_dir, cutout))
-        self.scans[cutout] = arr
-        if len(self.scans) > self.size:
-            self.scans.popitem(last=False)
-        return arr
-
-    def alignment(self, cutout: str) -> np.ndarray:
-        path = alignment_file(self.dataset_dir, cutout)
-        if path not in self.alignments:
-            self.alignments[path] = read_alignment(path)
-        return self.alignments[path]
-
-
 def _image_size(ff, dataset_dir: Path, name: str) -> tuple[int, int]:
     size = h5.read_image_size(ff, name)
     if size is None:  # e.g. a features file written by hloc: read the image itself
@@ -117,33 +92,68 @@ def _image_size(ff, dataset_dir: Path, name: str) -> tuple[int, int]:
     return size
 
 
-def correspondences(dataset_dir: Path, query: str, retrieved: list[str], ff, fm, cache: _ScanCache,
-                    skip_matches: int) -> dict:
-    """2D query keypoints (N,2) and floor-frame 3D points (N,3) over the retrieved cutouts, with
-    per-cutout counts (``{"p2d", "p3d", "db", "num_matches", "skipped"}``)."""
-    kpq = h5.read_keypoints(ff, query)
-    p2d, p3d, used, skipped = [], [], [], []
-    num_matches = 0
-    for r in retrieved:
-        try:
-            m, _ = h5.get_matches(fm, query, r)
-        except ValueError:
-            skipped.append((r, "not in the matches file"))
-            continue
-        if len(m) < max(1, skip_matches):
-            skipped.append((r, f"{len(m)} matches"))
+def lift_matches(dataset_dir: Path, retrieval: dict[str, list[str]], ff, fm,
+                 skip_matches: int) -> dict[tuple[str, str], dict]:
+    """Per (query, cutout) pair: the matched query keypoints ``p2d`` (K,2) and floor-frame
+    ``p3d`` (K,3) of the cutout keypoints that have depth, ``num_matches``, or ``skipped`` (why).
+
+    Visits the cutouts in sorted order and reads each ``XYZcut`` once for all the queries that
+    retrieved it (netvlad40: 14,240 pairs but ~2,000 cutouts of 46 MB each)."""
+    by_cutout: dict[str, list[str]] = {}
+    for q, retrieved in retrieval.items():
+        if q in ff and h5.KEYPOINTS in ff[q]:
+            for r in retrieved:
+                by_cutout.setdefault(r, []).append(q)
+    kp_query: dict[str, np.ndarray] = {}
+    alignments: dict[Path, np.ndarray] = {}
+    out: dict[tuple[str, str], dict] = {}
+    for r in tqdm(sorted(by_cutout), desc="Lifting cutouts", unit="cutout"):
+        todo = []
+        for q in by_cutout[r]:
+            try:
+                m, _ = h5.get_matches(fm, q, r)
+            except ValueError:
+                out[q, r] = {"skipped": "not in the matches file"}
+                continue
+            if len(m) < max(1, skip_matches):
+                out[q, r] = {"skipped": f"{len(m)} matches"}
+                continue
+            todo.append((q, m))
+        if not todo:
             continue
         kpr = h5.read_keypoints(ff, r)
-        if m[:, 0].max() >= len(kpq) or m[:, 1].max() >= len(kpr):
-            raise ValueError(f"Matches ({query}, {r}) index keypoints beyond those of the features "
-                             "file: were they made with another features file?")
-        num_matches += len(m)
-        X, valid = lift_keypoints(cache.xyz(r), kpr[m[:, 1]], h5.read_image_size(ff, r))
-        P = cache.alignment(r)
-        X = X[valid] @ P[:3, :3].T + P[:3, 3]
-        p2d.append(kpq[m[valid, 0]])
-        p3d.append(X)
-        used.append((r, int(valid.sum()), len(m)))
+        xyz = read_xyzcut(scan_file(dataset_dir, r))
+        path = alignment_file(dataset_dir, r)
+        if path not in alignments:
+            alignments[path] = read_alignment(path)
+        P = alignments[path]
+        size = h5.read_image_size(ff, r)
+        for q, m in todo:
+            if q not in kp_query:
+                kp_query[q] = h5.read_keypoints(ff, q)
+            if m[:, 0].max() >= len(kp_query[q]) or m[:, 1].max() >= len(kpr):
+                raise ValueError(f"Matches ({q}, {r}) index keypoints beyond those of the features "
+                                 "file: were they made with another features file?")
+            X, valid = lift_keypoints(xyz, kpr[m[:, 1]], size)
+            out[q, r] = {"p2d": kp_query[q][m[valid, 0]], "p3d": X[valid] @ P[:3, :3].T + P[:3, 3],
+                         "num_matches": len(m)}
+    return out
+
+
+def correspondences(retrieved: list[str], lifted: dict) -> dict:
+    """Concatenate one query's lifted pairs in retrieval order: 2D query keypoints (N,2),
+    floor-frame 3D points (N,3), per-cutout counts (``{"p2d", "p3d", "db", "num_matches",
+    "skipped"}``)."""
+    p2d, p3d, used, skipped = [], [], [], []
+    num_matches = 0
+    for r, pair in lifted:
+        if "skipped" in pair:
+            skipped.append((r, pair["skipped"]))
+            continue
+        num_matches += pair["num_matches"]
+        p2d.append(pair["p2d"])
+        p3d.append(pair["p3d"])
+        used.append((r, len(pair["p2d"]), pair["num_matches"]))
     cat = (lambda a, d: np.concatenate(a) if a else np.zeros((0, d)))
     return {"p2d": cat(p2d, 2), "p3d": cat(p3d, 3), "db": used, "num_matches": num_matches,
             "skipped": skipped}
@@ -177,9 +187,9 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     ret = parse_retrieval(retrieval)
     if not ret:
         raise ValueError(f"No queries in {retrieval}")
-    cache = _ScanCache(dataset_dir)
     poses, logs = {}, {}
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
+        lifted = lift_matches(dataset_dir, ret, ff, fm, conf["skip_matches"])
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
             if not (q in ff and h5.KEYPOINTS in ff[q]):
@@ -189,8 +199,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                 w, h = _image_size(ff, dataset_dir, q)
                 cam = query_camera(w, h)
                 cam["params"][0] = conf["focal_ratio"] * max(w, h)
-                corr = correspondences(dataset_dir, q, retrieved, ff, fm, cache,
-                                       conf["skip_matches"])
+                corr = correspondences(retrieved, [(r, lifted.pop((q, r))) for r in retrieved])
                 log.update({"camera": cam, "num_matches": corr["num_matches"],
                             "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
                             "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})

@@ -33,7 +33,7 @@ from tqdm import tqdm
 from . import colmap
 from .conf import merge, to_json
 from .utils import h5
-from .utils.parsers import parse_image_list, parse_retrieval
+from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.localization import previous_run_done, run_cli, write_outputs
 
 logger = logging.getLogger("casp_hloc")
@@ -129,8 +129,9 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
          conf: dict | None = None, min_num_inliers: int | None = None,
          overwrite: bool = False) -> Path:
-    """Localize every query of ``queries`` (a query list with intrinsics, or a list of
-    ``(name, camera dict)``) and write the poses file ``results``; returns ``results``.
+    """Localize every query of ``queries`` (a query list with intrinsics, a glob of several such
+    lists as hloc takes them, or a list of ``(name, camera dict)``) and write the poses file
+    ``results``; returns ``results``.
     The positional order is hloc's.
 
     ``conf`` overrides ``confs["default"]``; ``ransac_thresh`` (px),
@@ -153,7 +154,7 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     previous_run_done(results, conf, inputs, overwrite, skip_same=False)  # localizing again is cheap
     logger.info("Localization conf: %s", to_json(conf))
     t0 = time.perf_counter()
-    query_list = parse_image_list(queries) if isinstance(queries, (str, Path)) else list(queries)
+    query_list = parse_image_lists(queries) if isinstance(queries, (str, Path)) else list(queries)
     if not query_list:
         raise ValueError("No queries to localize")
     ret_dict = parse_retrieval(retrieval)
@@ -213,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--reference_sfm", type=Path, required=True, help="triangulated model")
     parser.add_argument("--queries", type=Path, required=True,
-                        help="query list with intrinsics: name MODEL W H params...")
+                        help="query list with intrinsics (name MODEL W H params...), or a quoted glob "
+                             "of several, e.g. 'queries/*_time_queries_with_intrinsics.txt'")
     parser.add_argument("--retrieval", type=Path, required=True, help="query -> db pairs file")
     parser.add_argument("--features", type=Path, required=True, help="features h5 (query + db)")
     parser.add_argument("--matches", type=Path, required=True, help="query-db matches h5")

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from pathlib import Path
 
 from .utils import h5
-from .utils.parsers import parse_image_list
+from .utils.parsers import parse_image_list, write_pairs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -73,11 +72,7 @@ def main(output: Path, image_list: Path | list[str] | None = None, image_dir: Pa
     else:
         pairs = [(q, r) for q in names_q for r in names_ref if q != r]
     logger.info("Found %d pairs.", len(pairs))
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(output.name + ".tmp")
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    os.replace(tmp, output)
-    return output
+    return write_pairs(output, pairs)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -41,8 +41,8 @@ import numpy as np
 from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .pairs_from_exhaustive import list_images
-from .triangulation import import_features_and_matches, move_model, write_pairs
-from .utils.parsers import parse_image_list, parse_pairs
+from .triangulation import import_features_and_matches, move_model
+from .utils.parsers import parse_image_list, parse_pairs, write_pairs
 
 logger = logging.getLogger("casp_hloc")
 

@@ -26,7 +26,7 @@ import numpy as np
 from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .utils import h5
-from .utils.parsers import parse_pairs
+from .utils.parsers import parse_pairs, write_pairs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -133,13 +133,6 @@ def import_features_and_matches(database: Path, name_to_id: dict[str, int], feat
     stats["images_with_keypoints"] = sum(1 for v in counts.values() if v > 0)
     stats["num_keypoints"] = int(sum(counts.values()))
     return stats
-
-
-def write_pairs(path: Path, pairs: list[tuple[str, str]]) -> Path:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    os.replace(tmp, path)
-    return path
 
 
 def move_model(src: Path, dst: Path) -> None:

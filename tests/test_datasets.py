@@ -115,6 +115,15 @@ def test_aachen_check_layout_names_what_is_missing(root, tmp_path):
     assert "points3D.bin" in str(err.value)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         aachen.check_layout(tmp_path / "nowhere")
+    # the two zips unpacked at different levels: sequences/ at the root, db/ + query/ under images/
+    split = tmp_path / "split"
+    shutil.copytree(root / "mini_aachen_small", split)
+    (split / "images").mkdir()
+    shutil.move(str(split / "images_upright"), str(split / "images" / "images_upright"))
+    (split / "images_upright" / "sequences").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match="must be under one images_upright/ root") as err:
+        aachen.check_layout(split)
+    assert str(split / "images" / "images_upright" / "db") in str(err.value)
 
 
 def test_aachen_check_layout_malformed_files(root, tmp_path):

@@ -101,7 +101,11 @@ def test_cli(setup, tmp_path):
     r = subprocess.run([sys.executable, "-m", "casp_hloc.localize_sfm", "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "--covisibility_clustering" in r.stdout
-    out = localize_sfm.cli(["--reference_sfm", str(sfm), "--queries", str(queries),
+    # hloc's way: a glob of the day and night lists
+    lines = queries.read_text().splitlines(keepends=True)
+    (tmp_path / "day_time_queries.txt").write_text(lines[0])
+    (tmp_path / "night_time_queries.txt").write_text("".join(lines[1:]))
+    out = localize_sfm.cli(["--reference_sfm", str(sfm), "--queries", str(tmp_path / "*_time_queries.txt"),
                             "--retrieval", str(d / "pairs-loc.txt"), "--features",
                             str(d / "feats.h5"), "--matches", str(d / "matches.h5"),
                             "--results", str(tmp_path / "p.txt"), "ransac.max_error=4.0"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from casp_hloc import pairs_from_exhaustive
-from casp_hloc.utils.parsers import parse_image_list, parse_pairs, parse_retrieval
+from casp_hloc.utils.parsers import parse_image_list, parse_image_lists, parse_pairs, parse_retrieval
 
 
 def test_parse_pairs_dedup_warns(tmp_path, caplog):
@@ -87,3 +87,18 @@ def test_pairs_from_exhaustive_cli(tmp_path):
     run = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_exhaustive", "--help"],
                          capture_output=True, text=True)
     assert run.returncode == 0 and "--image_dir" in run.stdout
+
+
+def test_parse_image_lists_glob_of_day_and_night(tmp_path):
+    (tmp_path / "day_time_queries_with_intrinsics.txt").write_text("query/day/a.jpg PINHOLE 64 48 50 50 32 24\n")
+    (tmp_path / "night_time_queries_with_intrinsics.txt").write_text(
+        "query/night/b.jpg PINHOLE 64 48 50 50 32 24\nquery/night/c.jpg PINHOLE 64 48 50 50 32 24\n")
+    both = parse_image_lists(tmp_path / "*_time_queries_with_intrinsics.txt")
+    assert [n for n, _ in both] == ["query/day/a.jpg", "query/night/b.jpg", "query/night/c.jpg"]
+    one = parse_image_lists(tmp_path / "day_time_queries_with_intrinsics.txt")
+    assert [n for n, _ in one] == ["query/day/a.jpg"]
+    with pytest.raises(FileNotFoundError, match="No image list matches"):
+        parse_image_lists(tmp_path / "*_nothing.txt")
+    (tmp_path / "x_time_queries_with_intrinsics.txt").write_text("query/day/a.jpg PINHOLE 64 48 50 50 32 24\n")
+    with pytest.raises(ValueError, match="query/day/a.jpg is listed in both"):
+        parse_image_lists(tmp_path / "*_time_queries_with_intrinsics.txt")

@@ -167,14 +167,32 @@ def test_malformed_inputs_fail_before_matching(dataset, tmp_path, no_matching):
     pairs.write_text(pairs.read_text() + "query/day/nexus5x/IMG_x.jpg\n")
     with pytest.raises(ValueError, match=rf"{pairs.name}:\d+"):
         pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
-    pairs.write_text("query/day/nexus5x/IMG_missing.jpg db/1000.jpg\n")
-    with pytest.raises(FileNotFoundError, match="IMG_missing.jpg"):
+    first_query = pairs.read_text().split()[0]
+    pairs.write_text(f"{first_query} db/missing.jpg\n")
+    with pytest.raises(FileNotFoundError, match="db/missing.jpg"):
+        pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
+    pairs.write_text("query/day/nexus5x/IMG_unlisted.jpg db/1000.jpg\n")
+    with pytest.raises(ValueError, match="No pair of .* starts with a query of the day/night lists"):
         pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
     (ds / "casp_hloc_mini.json").unlink()  # now a "real" dataset: the pairs must be given
     with pytest.raises(ValueError, match="--query_pairs is required"):
         pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         pipeline.main(outputs=tmp_path / "out", dataset=tmp_path / "nowhere", query_pairs=pairs)
+
+
+def test_pairs_of_unlisted_queries_are_skipped(dataset, tmp_path, no_matching):
+    """hloc's netvlad50 file names more query images than the day/night lists: their pairs are
+    dropped (warning) before the image check and matching, even if their images are absent."""
+    ds = tmp_path / "aachen_v1.1"
+    shutil.copytree(dataset, ds)
+    pairs = ds / read_manifest(ds)["query_pairs"]
+    listed = parse_pairs(pairs)
+    pairs.write_text(pairs.read_text() + "query/day/nexus5x/IMG_unlisted.jpg db/1000.jpg\n")
+    with pytest.raises(AssertionError, match="matching started"):  # got past every check
+        pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
+    kept = tmp_path / "out" / f"{pairs.stem}_listed.txt"
+    assert parse_pairs(kept) == listed
 
 
 def test_cli_help():

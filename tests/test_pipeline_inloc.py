@@ -63,7 +63,10 @@ def _write_ground_truth_matches(dataset: Path, features: Path, matches: Path) ->
             h5.write_matches(matches, q, r, m0, (m0 >= 0).astype(np.float32))
 
 
-def test_ground_truth_matches_localize_every_query(dataset, tmp_path):
+def test_ground_truth_matches_localize_every_query(dataset, tmp_path, monkeypatch):
+    reads = []
+    real_read = localize_inloc.read_xyzcut
+    monkeypatch.setattr(localize_inloc, "read_xyzcut", lambda path: reads.append(path) or real_read(path))
     outputs = tmp_path / "out"
     outputs.mkdir()
     _, conf = pipeline.resolve_conf(None, mini=True)
@@ -88,6 +91,9 @@ def test_ground_truth_matches_localize_every_query(dataset, tmp_path):
     assert summary["num_localized"] == len(lines)
     timings = json.loads((outputs / "timings.json").read_text())
     assert {"check_dataset", "match", "localization", "evaluate", "total"} <= set(timings)
+    # every scan read once although several queries retrieve the same cutouts
+    cutouts = {c for _, c in parse_pairs(pairs)}
+    assert 0 < len(reads) == len(set(reads)) <= len(cutouts) < len(parse_pairs(pairs))
 
 
 def test_random_weights_end_to_end(dataset, tmp_path):

@@ -102,7 +102,11 @@ def check_layout(dataset: Path) -> dict:
     if images is not None:
         for sub in ("db", "query"):
             if not (images / sub).is_dir():
-                problems.append(f"missing folder {images / sub}")
+                other = [str(dataset / rel / sub) for rel in IMAGE_DIRS
+                         if dataset / rel != images and (dataset / rel / sub).is_dir()]
+                hint = (f" (it is in {other[0]}: all images, sequences/ included, must be under one "
+                        f"images_upright/ root)") if other else ""
+                problems.append(f"missing folder {images / sub}{hint}")
     model = dataset / MODEL_DIR
     if not model.is_dir():
         problems.append(f"missing reference model folder {model} (unzip aachen_v1_1.zip there)")

@@ -39,7 +39,7 @@ from .. import localize_sfm, match_pairs, pairs_from_covisibility, triangulation
 from ..conf import merge
 from ..datasets import aachen as aachen_ds
 from ..datasets.common import read_manifest
-from ..utils.parsers import parse_image_list, parse_pairs
+from ..utils.parsers import parse_image_list, parse_pairs, write_pairs
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
                      run_cli)
 
@@ -112,20 +112,33 @@ def _resolve_dataset(dataset, dataset_root, variant, timer: StepTimer) -> tuple[
     return dataset, manifest
 
 
-def _check_inputs(dataset: Path, query_pairs: Path) -> tuple[dict, list]:
+def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict, list, Path]:
+    """Layout, the day + night query lists, and the query pairs restricted to listed queries
+    (hloc's netvlad50 file names 1,040 query images, the lists 1,015: the extra ones would only
+    cost matching time, or stop the run if their images are absent)."""
     layout = aachen_ds.check_layout(dataset)
     if not Path(query_pairs).is_file():
         raise FileNotFoundError(f"Query pairs file does not exist: {query_pairs}")
+    queries = []
+    for group in ("day", "night"):
+        queries += parse_image_list(layout["queries"][group])
+    listed = {n for n, _ in queries}
     pairs = parse_pairs(query_pairs)
-    names = sorted({n for p in pairs for n in p})
+    kept = [p for p in pairs if p[0] in listed]
+    if not kept:
+        raise ValueError(f"No pair of {query_pairs} starts with a query of the day/night lists "
+                         f"(expected lines 'query/... db/...')")
+    if len(kept) < len(pairs):
+        extra = sorted({p[0] for p in pairs} - listed)
+        logger.warning("%s: %d pairs of %d queries that are not in the query lists are skipped, e.g. %s",
+                       query_pairs, len(pairs) - len(kept), len(extra), ", ".join(extra[:3]))
+        query_pairs = write_pairs(outputs / f"{Path(query_pairs).stem}_listed.txt", kept)
+    names = sorted({n for p in kept for n in p})
     missing = [n for n in names if not (layout["images"] / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} image(s) named in {query_pairs} are missing in "
                                 f"{layout['images']}, e.g. " + ", ".join(missing[:5]))
-    queries = []
-    for group in ("day", "night"):
-        queries += parse_image_list(layout["queries"][group])
-    return layout, queries
+    return layout, queries, Path(query_pairs)
 
 
 def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis: int | None = None,
@@ -166,7 +179,7 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
     paths = output_paths(outputs, conf, num_covis, query_pairs)
 
     with timer.step("check_dataset"):
-        layout, queries = _check_inputs(dataset, query_pairs)
+        layout, queries, loc_pairs = _check_inputs(dataset, query_pairs, outputs)
     check_run_record(paths["record"], {"conf": conf, "preset": name, "dataset": str(dataset),
                                        "query_pairs": str(query_pairs), "weights": weights},
                      overwrite)
@@ -188,12 +201,12 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
                            features=paths["features"], matches=paths["sfm_matches"],
                            conf=conf["triangulation"], overwrite=overwrite)
     with timer.step("match_queries"):
-        match_pairs.main(conf=conf["matcher"], pairs=query_pairs, image_dir=layout["images"],
+        match_pairs.main(conf=conf["matcher"], pairs=loc_pairs, image_dir=layout["images"],
                          features=paths["query_features"], matches=paths["loc_matches"],
                          features_ref=paths["features"], max_kps=0, overwrite=overwrite,
                          weights=weights)
     with timer.step("localization"):
-        localize_sfm.main(reference_sfm=paths["sfm"], queries=queries, retrieval=query_pairs,
+        localize_sfm.main(reference_sfm=paths["sfm"], queries=queries, retrieval=loc_pairs,
                           features=paths["query_features"], matches=paths["loc_matches"],
                           results=paths["results"], conf=conf["localization"],
                           overwrite=overwrite)

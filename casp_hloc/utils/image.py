@@ -8,7 +8,8 @@ import numpy as np
 
 
 def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
-    """Read an image (no EXIF auto-rotation, as hloc). Raises naming the file."""
+    """Read an image as stored, ignoring any EXIF orientation (as COLMAP does, so sizes match the
+    intrinsics lists and models; hloc's reader lets OpenCV apply it). Raises naming the file."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"Image does not exist: {path}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
+import os
 from pathlib import Path
 
 import numpy as np
@@ -122,12 +123,30 @@ def parse_image_list(path, with_intrinsics: bool = True):
 
 
 def parse_image_lists(pattern, with_intrinsics: bool = True):
-    """Concatenate every image list matching a glob ``pattern`` (e.g. day + night lists)."""
+    """One image list, or the concatenation of every list matching a glob ``pattern`` in
+    sorted order (hloc's ``queries/*_time_queries_with_intrinsics.txt`` = day + night)."""
     pattern = Path(pattern)
-    files = sorted(pattern.parent.glob(pattern.name))
+    if pattern.is_file():
+        return parse_image_list(pattern, with_intrinsics=with_intrinsics)
+    files = sorted(f for f in pattern.parent.glob(pattern.name) if f.is_file())
     if not files:
         raise FileNotFoundError(f"No image list matches {pattern}")
-    images = []
+    images, seen = [], {}
     for f in files:
-        images += parse_image_list(f, with_intrinsics=with_intrinsics)
+        for item in parse_image_list(f, with_intrinsics=with_intrinsics):
+            name = item[0] if with_intrinsics else item
+            if name in seen:
+                raise ValueError(f"Image {name} is listed in both {seen[name]} and {f}")
+            seen[name] = f
+            images.append(item)
     return images
+
+
+def write_pairs(path: Path, pairs) -> Path:
+    """Write a pairs file (``name0 name1`` per line) atomically (tmp file + ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    os.replace(tmp, path)
+    return path
