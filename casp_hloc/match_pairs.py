@@ -76,9 +76,10 @@ confs: dict[str, dict] = {
     # Aachen-scale mapping: coarser cells (2x2 lattice nodes) and hloc's 8192 cap per image.
     "casp_aachen": _preset("matches-casp_aachen", {"resize_max": 1024},
                            {"cell_size": 2, "max_error": 2.0}, 8192),
-    # InLoc: both queries and cutouts new; no tracks needed, so keep full precision, no cap.
+    # InLoc: both queries and cutouts new; no tracks needed, so keep full precision, no cap:
+    # the cutouts (always the refined side) keep their raw sub-pixel points.
     "casp_inloc": _preset("matches-casp_inloc", {"resize_max": 1024},
-                          {"cell_size": 1, "max_error": 1.0}, None),
+                          {"cell_size": 1, "max_error": 1.0, "raw_refined": True}, None),
     # Fast: lite model at 640 px.
     "casp_lite640": _preset("matches-casp_lite640", {"model": "casp_lite", "resize_max": 640},
                             {"cell_size": 1, "max_error": 1.0}, None),

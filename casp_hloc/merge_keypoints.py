@@ -27,6 +27,9 @@ continuous sub-pixel positions. The merge exploits this:
   ``match_pairs`` feeds the fixed image as CasP's first (lattice) input, so database observations sit
   on the database lattice, where the mapping keypoints were merged, and the query side gets the
   refined sub-pixel points.
+* ``raw_refined``: an image that is only ever CasP's second (refined) input keeps each raw
+  observation as its own keypoint, no cell averaging across pairs (InLoc's cutouts: no tracks are
+  built, so nothing is gained by merging and up to half a cell of precision would be lost).
 
 Streaming: :func:`merge` processes one image at a time (its observations from all its pairs),
 writes that image's keypoints, and spills the per-observation keypoint ids to an on-disk
@@ -54,6 +57,7 @@ default_conf = {
     "cell_size": 1,      # cell side in network-input lattice nodes (1 = one keypoint per node)
     "max_error": 1.0,    # snapping / re-assignment radius, network-input pixels of that image
     "min_score": 1e-6,   # weights are clipped to this so zero-confidence matches still count
+    "raw_refined": False,  # an image seen only as the refined (second) side keeps every raw point
 }
 
 _EMPTY_IDS = np.zeros(0, np.int32)
@@ -284,7 +288,7 @@ def merge(pairs: Sequence[PairRecord],
                 kpts = fixed[name]
                 ids = snap_to_fixed(xy, kpts, float(conf["max_error"]) * float(scale.mean()))
                 kp_scores = None
-            elif fixed is not None:
+            elif fixed is not None or (conf["raw_refined"] and not lattice.any()):
                 kpts, kp_scores, ids = raw_keypoints(xy, w, max_kps)
             elif method == "hloc":
                 kpts, ids = merge_image_hloc_style(xy, w, conf.get("hloc_cell_size", 8),

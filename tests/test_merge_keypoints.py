@@ -90,6 +90,25 @@ def test_weighted_mean_position():
     np.testing.assert_allclose(scores["a"], [1.0])
 
 
+def test_raw_refined_keeps_every_refined_point():
+    # image "b" is only ever the refined side; two pairs put points 0.3 px apart (one cell)
+    s = np.array([1.0, 1.0])
+    ref0 = np.array([[10.6, 10.4], [40.2, 20.0]], np.float32)
+    ref1 = np.array([[10.9, 10.4]], np.float32)
+    raw = [(np.array([[1.0, 1.0], [5.0, 5.0]], np.float32), ref0, np.array([0.5, 0.5], np.float32)),
+           (np.array([[9.0, 9.0]], np.float32), ref1, np.array([0.5], np.float32))]
+    pairs = [("a", "b", False), ("c", "b", False)]
+    merged, _, _, _ = run_merge(raw, pairs, {n: s for n in "abc"})
+    assert len(merged["b"]) == 2  # the two close points became one averaged keypoint
+    kps, _, matches, _ = run_merge(raw, pairs, {n: s for n in "abc"}, conf={"raw_refined": True})
+    assert sorted(map(tuple, kps["b"].tolist())) == sorted(map(tuple, np.concatenate([ref0, ref1]).tolist()))
+    for (a, b), (m, _) in matches.items():  # every match points at its own raw position
+        src = ref0 if a == "a" else ref1
+        np.testing.assert_array_equal(kps["b"][m[m >= 0]], src)
+    # the lattice side is merged as usual (an image with lattice observations is not raw)
+    np.testing.assert_array_equal(kps["a"], merged["a"])
+
+
 def test_one_to_one_equals_greedy():
     rng = np.random.default_rng(1)
     for _ in range(30):
