@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from casp_hloc.train.losses import (casp_loss, coarse_nll, fine_nll, grid_index, log_dual_softmax,
-                                    subpixel_l2)
+                                    subpixel_l2, subpixel_l2_all, warped_grid)
 from casp_hloc.train.supervision import FINE_GRID
 from casp_hloc.train.trainer import default_conf, lr_at
 
@@ -63,11 +63,47 @@ def test_subpixel_l2_known_value():
     assert subpixel_l2(points1[:0], biases0[:0], warp[:0], target[:0]).item() == 0
 
 
+def test_subpixel_l2_all_grid_points_known_value():
+    # identity window homography: grid point g of image 0 lands at coarse1 + g in image 1
+    H = torch.eye(3).repeat(2, 1, 1).requires_grad_()
+    coarse1 = torch.tensor([[16.0, 24.0], [40.0, 8.0]])
+    g = torch.as_tensor(FINE_GRID, dtype=torch.float32)
+    torch.testing.assert_close(warped_grid(H, coarse1), coarse1[:, None] + g[None])
+    warp = coarse1[:, None] + g[None] + torch.tensor([0.3, 0.4])  # GT 0.5 px away everywhere
+    target = torch.zeros(2, 64, dtype=torch.long)
+    target[1] = -1                                                  # second match: no GT
+    loss = subpixel_l2_all(H, coarse1, warp, target)
+    assert loss.item() == pytest.approx(0.5, rel=1e-5)
+    loss.backward()
+    assert H.grad[0].abs().sum() > 0 and H.grad[1].abs().sum() == 0
+    # a translation of the window by (0.15, 0.2) half-res px moves every point by (0.3, 0.4): zero loss
+    T = torch.eye(3).repeat(2, 1, 1)
+    T[:, 0, 2], T[:, 1, 2] = 0.15, 0.2
+    assert subpixel_l2_all(T, coarse1, warp, target).item() == pytest.approx(0.0, abs=1e-5)
+    assert subpixel_l2_all(H[:0], coarse1[:0], warp[:0], target[:0]).item() == 0
+
+
+def test_warped_grid_is_the_models_refined_point():
+    """At the selected pixel-level point, the all-points loss sees exactly the model's points1."""
+    from casp_hloc.models.casp import CasP, casp_config
+
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    img = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        out = model({"image0": img, "image1": torch.roll(img, 3, dims=3)})
+    assert len(out["points1"]) > 0
+    a = grid_index(out["fine_cls_biases0"])
+    pred = warped_grid(out["fine_reg_homography"], out["points1_coarse"])
+    torch.testing.assert_close(pred[torch.arange(len(a)), a], out["points1"], atol=1e-4, rtol=0)
+
+
 def test_total_loss_uses_paper_weights():
     torch.manual_seed(0)
     out = {"sim16": torch.randn(1, 4, 4), "feat8_0": torch.randn(1, 16, 8), "feat8_1": torch.randn(1, 16, 8),
            "fine_cls_sim": torch.randn(3, 64, 64), "points1": torch.randn(3, 2) + 20,
-           "fine_cls_biases0": torch.full((3, 2), -3.5)}
+           "fine_cls_biases0": torch.full((3, 2), -3.5), "fine_reg_homography": torch.eye(3).repeat(3, 1, 1),
+           "points1_coarse": torch.full((3, 2), 16.0)}
     spv = {"gt16": torch.tensor([[0, 0], [1, 2], [1, 3]]), "gt8": torch.tensor([[0], [5], [6]]),
            "fine_target": torch.randint(0, 64, (3, 64)), "fine_warp": torch.full((3, 64, 2), 20.0)}
     total, logs = casp_loss(out, spv)
@@ -77,6 +113,13 @@ def test_total_loss_uses_paper_weights():
     assert logs["l8"] == pytest.approx(-log_dual_softmax(sim8[None], 0.1)[0, 5, 6].item(), rel=1e-5)
     with pytest.raises(ValueError, match="spv_coarse_indices"):
         casp_loss(out | {"fine_cls_sim": torch.randn(2, 64, 64)}, spv)
+    _, sel = casp_loss(out, spv, {"sub_points": "selected"})
+    assert sel["lsub"] == pytest.approx(subpixel_l2(out["points1"], out["fine_cls_biases0"], spv["fine_warp"],
+                                                    spv["fine_target"]).item())
+    assert logs["lsub"] == pytest.approx(subpixel_l2_all(out["fine_reg_homography"], out["points1_coarse"],
+                                                         spv["fine_warp"], spv["fine_target"]).item())
+    with pytest.raises(ValueError, match="sub_points"):
+        casp_loss(out, spv, {"sub_points": "some"})
 
 
 def test_lr_schedule():

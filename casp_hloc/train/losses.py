@@ -2,7 +2,9 @@
 1/8 (one-to-one GT), pixel-level NLL on the fine dual-softmax and the sub-pixel l2 loss.
 
 Total: ``L = w16 * L16 + w8 * L8 + wf * Lf + wsub * Lsub`` with the paper's weights
-(0.5, 0.5, 0.25, 1.0). Sub-pixel distances are in network-input pixels (centres at integers).
+(0.5, 0.5, 0.25, 1.0). Lsub is by default taken at all 64 image-0 fine grid points of a match
+(``sub_points="all"``, as EfficientLoFTR's fine loss over all pixel-level GT) rather than only at
+the point the pixel-level stage selected (``"selected"``). Sub-pixel distances are in network-input pixels (centres at integers).
 """
 from __future__ import annotations
 
@@ -16,6 +18,8 @@ loss_defaults = {
     "wf": 0.25,
     "wsub": 1.0,
     "sub_max": 8.0,  # sub-pixel errors are clipped (robustness to a wrong pixel-level pick)
+    "sub_points": "all",  # Lsub at "all" 64 image-0 grid points warped by the regressed window
+                          # homography, or only at the "selected" pixel-level point (what inference uses)
 }
 
 
@@ -67,6 +71,34 @@ def subpixel_l2(points1: torch.Tensor, biases0: torch.Tensor, warp: torch.Tensor
     return err.clamp(max=max_err).mean()
 
 
+def subpixel_l2_all(homography: torch.Tensor, coarse1: torch.Tensor, warp: torch.Tensor,
+                    target: torch.Tensor, max_err: float = 8.0) -> torch.Tensor:
+    """Mean l2 distance, over every image-0 fine grid point with a target, between its image-1
+    position under the regressed window homography and its GT warp.
+
+    The model refines a point the same way (``points1 = coarse1 + 2 H p0 - 4``, ``p0`` in
+    half-resolution window units: ``2 + g / 2`` for the grid offset ``g``), so this supervises the
+    (M, 3, 3) ``homography`` at 64 points per match instead of one."""
+    valid = target >= 0
+    if homography.shape[0] == 0 or not bool(valid.any()):
+        return homography.sum() * 0.0
+    pred = warped_grid(homography, coarse1)
+    err = torch.linalg.norm(pred[valid] - warp.to(pred.device)[valid].float(), dim=-1)
+    return err.clamp(max=max_err).mean()
+
+
+def warped_grid(homography: torch.Tensor, coarse1: torch.Tensor) -> torch.Tensor:
+    """(M, 64, 2) image-1 positions of the 64 image-0 fine grid points under the (M, 3, 3) window
+    homographies, for 1/8 image-1 token centres ``coarse1`` (M, 2), full-resolution pixels."""
+    from .supervision import FINE_GRID
+
+    g = torch.as_tensor(FINE_GRID, dtype=torch.float32, device=homography.device)
+    p0 = torch.cat([2 + g / 2, torch.ones_like(g[:, :1])], dim=-1)            # (64, 3)
+    q = torch.einsum("mij,pj->mpi", homography.float(), p0)
+    q = q[..., :2] / (q[..., 2:] + 1e-8)
+    return coarse1.float()[:, None] + 2 * q - 4
+
+
 def casp_loss(out: dict, spv: dict, conf: dict | None = None) -> tuple[torch.Tensor, dict]:
     """Total loss and a dict of float terms from the model's training outputs and :func:`build`
     supervision (see ``casp_hloc.train.supervision``)."""
@@ -86,7 +118,12 @@ def casp_loss(out: dict, spv: dict, conf: dict | None = None) -> tuple[torch.Ten
         raise ValueError(f"Fine stage has {fine_sim.shape[0]} matches but supervision has {target.shape[0]}: "
                          "the model must use spv_coarse_indices in training mode")
     lf = fine_nll(fine_sim, target)
-    lsub = subpixel_l2(out["points1"], out["fine_cls_biases0"], warp, target, c["sub_max"])
+    if c["sub_points"] == "all":
+        lsub = subpixel_l2_all(out["fine_reg_homography"], out["points1_coarse"], warp, target, c["sub_max"])
+    elif c["sub_points"] == "selected":
+        lsub = subpixel_l2(out["points1"], out["fine_cls_biases0"], warp, target, c["sub_max"])
+    else:
+        raise ValueError(f"loss sub_points must be 'all' or 'selected', not {c['sub_points']!r}")
     total = c["w16"] * l16 + c["w8"] * l8 + c["wf"] * lf + c["wsub"] * lsub
     with torch.no_grad():
         logs = {"loss": float(total), "l16": float(l16), "l8": float(l8), "lf": float(lf), "lsub": float(lsub),

@@ -205,8 +205,11 @@ class CasP(nn.Module):
         indices = out["coarse_indices"]
         b, i, j = indices
         out["coarse_cls_indices"] = indices
-        pts0 = 8 * torch.stack([i % w8_0, i // w8_0], dim=-1).to(x8_0.dtype)
-        pts1 = 8 * torch.stack([j % w8_1, j // w8_1], dim=-1).to(x8_0.dtype)
+        # point geometry in float32 (float64 in a float64 model) even under autocast: bf16 / fp16
+        # would round coordinates >= 256 / 2048 to whole (or coarser) pixels
+        pdt = torch.promote_types(x8_0.dtype, torch.float32)
+        pts0 = 8 * torch.stack([i % w8_0, i // w8_0], dim=-1).to(pdt)
+        pts1 = 8 * torch.stack([j % w8_1, j // w8_1], dim=-1).to(pdt)
         out.update(points0_coarse=pts0, points1_coarse=pts1)
 
         m = indices.shape[1]
@@ -219,11 +222,11 @@ class CasP(nn.Module):
             out.update(self.fine_cls_matching(w0, w1))
             out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
                                               out["fine_cls_biases1"]))
-        bias0, bias1 = out["fine_cls_biases0"], out["fine_cls_biases1"]
+        bias0, bias1 = out["fine_cls_biases0"].to(pdt), out["fine_cls_biases1"].to(pdt)
         out["points0_pixel"] = pts0 + bias0
         out["points1_pixel"] = pts1 + bias1
         out["points0_subpixel"] = out["points0_pixel"]
-        out["points1_subpixel"] = out["points1_pixel"] + 4 * out["fine_reg_biases"]
+        out["points1_subpixel"] = out["points1_pixel"] + 4 * out["fine_reg_biases"].to(pdt)
         p0, p1 = out["points0_subpixel"], out["points1_subpixel"]
         if "scale0" in data:
             p0 = p0 * data["scale0"][b]
@@ -238,4 +241,5 @@ class CasP(nn.Module):
         return {"fine_cls_sim": ref.new_zeros(0, 64, 64), "fine_cls_heatmap": ref.new_zeros(0, 64, 64),
                 "fine_cls_indices": torch.zeros(3, 0, dtype=torch.long, device=ref.device),
                 "fine_cls_biases0": z2, "fine_cls_biases1": z2.clone(),
-                "fine_reg_four_point": ref.new_zeros(0, 2, 2, 2), "fine_reg_biases": z2.clone()}
+                "fine_reg_four_point": ref.new_zeros(0, 2, 2, 2), "fine_reg_biases": z2.clone(),
+                "fine_reg_homography": ref.new_zeros(0, 3, 3)}

@@ -60,6 +60,12 @@ class FinePreprocess(nn.Module):
         return self.crop(f0, b, i), self.crop(f1, b, j)
 
 
+def full_precision(ref: torch.Tensor):
+    """Autocast off on ``ref``'s device: the fine stage's geometry and logits stay in the model's
+    float dtype under mixed precision."""
+    return torch.autocast(ref.device.type, enabled=False)
+
+
 def fine_grid(window: int, device=None, dtype=torch.float32) -> torch.Tensor:
     """(window^2, 2) offsets (x, y) in {-(w-1)/2 .. (w-1)/2}, row-major (index = w*y + x)."""
     r = torch.arange(window, device=device, dtype=dtype) - (window - 1) / 2
@@ -79,12 +85,14 @@ class FineMatching(nn.Module):
         """w0, w1 (M,C,5,5) -> fine_cls_sim/heatmap (M,64,64), fine_cls_indices (3,M),
         fine_cls_biases0/1 (M,2) offsets in full-res pixels."""
         m, c = w0.shape[:2]
-        g = self.grid.to(w0.dtype)
-        norm = (g / 4).reshape(1, self.window_size, self.window_size, 2).expand(m, -1, -1, -1)
-        f0 = F.grid_sample(w0, norm, mode="bilinear", align_corners=True).flatten(2)
-        f1 = F.grid_sample(w1, norm, mode="bilinear", align_corners=True).flatten(2)
-        sim = f0.transpose(1, 2) @ f1 / c                         # (M, 64, 64)
-        heat = sim.softmax(dim=1) * sim.softmax(dim=2)
+        with full_precision(w0):  # logits reach ~250: bf16 would round them to whole units
+            w0, w1 = w0.to(self.grid.dtype), w1.to(self.grid.dtype)
+            g = self.grid.to(w0.dtype)
+            norm = (g / 4).reshape(1, self.window_size, self.window_size, 2).expand(m, -1, -1, -1)
+            f0 = F.grid_sample(w0, norm, mode="bilinear", align_corners=True).flatten(2)
+            f1 = F.grid_sample(w1, norm, mode="bilinear", align_corners=True).flatten(2)
+            sim = f0.transpose(1, 2) @ f1 / c                     # (M, 64, 64)
+            heat = sim.softmax(dim=1) * sim.softmax(dim=2)
         n = g.shape[0]
         flat = heat.detach().reshape(m, -1).argmax(dim=-1)
         i, j = flat // n, flat % n
@@ -166,9 +174,13 @@ class FineHomo(nn.Module):
         """w0, w1 (M,C,5,5); bias0/1 (M,2) pixel-level offsets -> fine_reg_four_point (M,2,2,2),
         fine_reg_biases (M,2) in half-resolution window units, fine_reg_homography (M,3,3)."""
         four = self.update_block_4.cnn(self.correlation_features(w0, w1))  # (M,2,2,2)
+        with full_precision(four):
+            return self._warp(four.to(bias0.dtype), bias0, bias1)
+
+    def _warp(self, four: torch.Tensor, bias0: torch.Tensor, bias1: torch.Tensor) -> dict:
         e = float(self.window_size - 1)
         corners = torch.tensor([[0.0, 0.0], [e, 0.0], [0.0, e], [e, e]],
-                               device=w0.device, dtype=four.dtype)
+                               device=four.device, dtype=four.dtype)
         disp = four.flatten(2).transpose(1, 2)                          # (M, 4, 2) TL TR BL BR
         homography = perspective_from_corners(corners.expand(len(four), -1, -1), corners + disp)
         half = self.window_size // 2
