@@ -143,8 +143,15 @@ def test_patchify_roundtrip_and_injection():
     priors = torch.tensor([[[1, 2, 3], [4, 5, 6]]])
     gt = torch.tensor([[2, 9]])
     injected = inject_ground_truth(priors, gt)
-    assert injected.tolist() == [[[1, 2, 3], [4, 5, 9]]]
+    assert injected.tolist() == [[[2, 1, 3], [9, 4, 5]]]  # GT first, then the best predicted
     assert inject_ground_truth(priors, torch.tensor([[-1, -1]])).tolist() == priors.tolist()
+    # one-to-many: every GT destination is in, the weakest predictions leave, no duplicates
+    gt = torch.tensor([[[7, 8], [6, 4]]])
+    assert inject_ground_truth(priors, gt).tolist() == [[[7, 8, 1], [6, 4, 5]]]
+    priors = torch.tensor([[[1, 2, 3, 9]]])
+    assert inject_ground_truth(priors, torch.tensor([[[5, 9, 6]]])).tolist() == [[[5, 9, 6, 1]]]
+    with pytest.raises(ValueError, match="do not fit"):
+        inject_ground_truth(priors, torch.zeros(1, 1, 5, dtype=torch.long))
 
 
 def test_training_outputs_and_gradients():

@@ -68,6 +68,24 @@ def test_homography_pairs_ground_truth(photo_dir):
     np.testing.assert_array_equal(ds[2]["image1"].numpy(), ds[2]["image1"].numpy())
 
 
+def test_minification_and_antialiasing():
+    from casp_hloc.train.data import antialiased, minification
+
+    a = np.diag([3.0, 3.0, 1.0])  # canvas -> photo: 3 photo px per canvas px
+    assert minification(a, (64, 48)) == pytest.approx(3.0)
+    assert minification(np.linalg.inv(a), (64, 48)) == pytest.approx(1 / 3)
+    # a 1-px checkerboard minified 3x: plain bilinear sampling aliases it into a strong pattern,
+    # the pre-filtered photo gives (nearly) flat grey
+    yy, xx = np.mgrid[:300, :300]
+    photo = ((xx + yy) % 2).astype(np.float32)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    a = np.array([[3.1, 0, 0.3], [0, 3.1, 0.7], [0, 0, 1]])
+    plain = cv2.warpPerspective(photo, a, (64, 48), flags=flags)
+    filtered = cv2.warpPerspective(antialiased(photo, minification(a, (64, 48))), a, (64, 48), flags=flags)
+    assert plain.std() > 0.1 and filtered.std() < 0.2 * plain.std()
+    assert antialiased(photo, 0.8) is photo
+
+
 def test_homography_pairs_bad_inputs(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="No images"):
@@ -119,10 +137,14 @@ def test_supervision_build_scale_change():
     assert {tuple(x) for x in g16.T} == expect
     # priors point to a GT 1/16 token; injected index sets are consistent
     pri = spv["spv_prior0to1"].numpy()
-    assert pri.shape == (2, 64)
-    for b, k in zip(*np.nonzero(pri >= 0)):
-        assert (b, k, pri[b, k]) in expect
-    np.testing.assert_array_equal(pri[1], np.arange(64))
+    assert pri.shape == (2, 64, 4)
+    for b, k, t in zip(*np.nonzero(pri >= 0)):
+        assert (b, k, pri[b, k, t]) in expect
+    # every one-to-many 1/16 pair is a prior, each once, slots filled from the first
+    assert {(b, k, pri[b, k, t]) for b, k, t in zip(*np.nonzero(pri >= 0))} == expect
+    assert not ((pri[..., 1:] >= 0) & (pri[..., :-1] < 0)).any()
+    np.testing.assert_array_equal(pri[1, :, 0], np.arange(64))
+    assert (pri[1, :, 1:] == -1).all()
     ci = spv["spv_coarse_indices"].numpy()
     assert ci.shape[1] == 100 and spv["fine_target"].shape == (100, 64) and spv["fine_warp"].shape == (100, 64, 2)
     assert {tuple(x) for x in ci.T} <= {tuple(x) for x in g8.T}

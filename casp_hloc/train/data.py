@@ -41,8 +41,27 @@ homography_defaults = {
     "photo_min_side": (0.6, 1.0),  # crop of image 0 covers this fraction of the photo's short side
     "photometric": True,
     "dark_prob": 0.15,  # strong darkening (day-night) per image
+    "antialias": True,  # Gaussian pre-filter of the photo by each crop's minification (no aliasing)
     "seed": 0,
 }
+
+
+def minification(a: np.ndarray, size: tuple[int, int]) -> float:
+    """Photo pixels per canvas pixel (sqrt of the Jacobian determinant) of the canvas-to-photo
+    homography ``a`` at the canvas centre."""
+    w, h = size
+    c = np.array([[w / 2 - 0.5, h / 2 - 0.5], [w / 2 + 0.5, h / 2 - 0.5], [w / 2 - 0.5, h / 2 + 0.5]])
+    q = cv2.perspectiveTransform(c[None], a)[0]
+    jac = np.stack([q[1] - q[0], q[2] - q[0]], 1)
+    return float(np.sqrt(abs(np.linalg.det(jac))))
+
+
+def antialiased(photo: np.ndarray, m: float) -> np.ndarray:
+    """``photo`` low-passed for a minification by ``m`` (sigma = 0.5 sqrt(m^2 - 1) photo pixels,
+    none when m <= 1)."""
+    if m <= 1.0:
+        return photo
+    return cv2.GaussianBlur(photo, (0, 0), 0.5 * math.sqrt(m * m - 1.0))
 
 
 def _list_images(root: Path) -> list[Path]:
@@ -176,8 +195,10 @@ class HomographyPairs(PairDataset):
         centre1 = centre + rng.uniform(-0.15, 0.15, 2) * side
         a1 = sample_canvas_to_photo(self.size, centre1, side, scale, theta1, c["perspective"], rng)
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        img0 = cv2.warpPerspective(photo, a0, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT)
-        img1 = cv2.warpPerspective(photo, a1, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        src0 = antialiased(photo, minification(a0, self.size)) if c["antialias"] else photo
+        src1 = antialiased(photo, minification(a1, self.size)) if c["antialias"] else photo
+        img0 = cv2.warpPerspective(src0, a0, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        img1 = cv2.warpPerspective(src1, a1, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT)
         ones = np.ones_like(photo)
         m0 = cv2.warpPerspective(ones, a0, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT) > 0.999
         m1 = cv2.warpPerspective(ones, a1, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT) > 0.999

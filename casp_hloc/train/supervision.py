@@ -44,17 +44,20 @@ def to_16(idx: np.ndarray, w8: int) -> np.ndarray:
     return (idx // w8 // 2) * (w8 // 2) + (idx % w8) // 2
 
 
-def _prior(src16: np.ndarray, dst16: np.ndarray, n16: int) -> np.ndarray:
-    """For each 1/16 source token the destination 1/16 token with the most 1/8 matches, or -1."""
-    out = np.full(n16, -1, np.int64)
+def _prior(src16: np.ndarray, dst16: np.ndarray, n16: int, k: int = 4) -> np.ndarray:
+    """(n16, k) destination 1/16 tokens of each 1/16 source token, most 1/8 matches first, -1
+    padded: the one-to-many ground truth injected into the top-k priors (a 1/16 token holds 4
+    1/8 tokens, so it has at most 4 destinations)."""
+    out = np.full((n16, k), -1, np.int64)
     if len(src16) == 0:
         return out
     pairs, counts = np.unique(np.stack([src16, dst16], 1), axis=0, return_counts=True)
-    order = np.lexsort((-counts, pairs[:, 0]))  # by source, most matches first
+    order = np.lexsort((pairs[:, 1], -counts, pairs[:, 0]))  # by source, most matches first
     pairs = pairs[order]
-    first = np.ones(len(pairs), bool)
-    first[1:] = pairs[1:, 0] != pairs[:-1, 0]
-    out[pairs[first, 0]] = pairs[first, 1]
+    start = np.r_[0, np.flatnonzero(pairs[1:, 0] != pairs[:-1, 0]) + 1]
+    rank = np.arange(len(pairs)) - np.repeat(start, np.diff(np.r_[start, len(pairs)]))
+    keep = rank < k
+    out[pairs[keep, 0], rank[keep]] = pairs[keep, 1]
     return out
 
 
@@ -81,7 +84,7 @@ def build(samples: list[dict], size: tuple[int, int], max_fine: int | None = 256
           rng: np.random.Generator | None = None) -> dict:
     """Batch supervision for ``samples`` of network size ``size = (W, H)``.
 
-    Returns tensors: ``spv_prior0to1/1to0`` (N, L16) int64, ``spv_coarse_indices`` (3, M) int64
+    Returns tensors: ``spv_prior0to1/1to0`` (N, L16, 4) int64 (-1 padded), ``spv_coarse_indices`` (3, M) int64
     (at most ``max_fine`` GT matches per pair, random subset, sorted by (b, i)), ``gt8`` / ``gt16``
     (3, K) int64 (b, i, j) of all GT matches at 1/8 and the one-to-many pairs at 1/16,
     ``fine_warp`` (M, 64, 2) float32 and ``fine_target`` (M, 64) int64 for the fine stage.

@@ -153,7 +153,8 @@ class CasP(nn.Module):
             image0, image1: (N, 1, H, W) float32 gray in [0, 1], sides multiples of 32.
             scale0, scale1 (optional): (N, 2) original/resized ratio; points are multiplied by it
                 (the official rule, ``p * scale``).
-            spv_prior0to1 / spv_prior1to0 (training only): (N, L16) int64 ground-truth priors.
+            spv_prior0to1 / spv_prior1to0 (training only): (N, L16[, r]) int64 ground-truth
+                priors (one-to-many, best first, -1 = none), injected into the top-k.
             spv_coarse_indices (training only): (3, M) int64 ground-truth 1/8 matches used by the
                 fine stage instead of the predicted ones.
         Output keys (M = number of matches over the batch):

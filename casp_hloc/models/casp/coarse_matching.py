@@ -215,9 +215,17 @@ def lookup_reverse(q_other: torch.Tensor, cand_other: torch.Tensor,
 
 
 def inject_ground_truth(priors: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """Put the ground-truth prior (n, L) (-1 = none) in the last top-k slot when it is missing."""
-    present = (priors == gt[..., None]).any(-1)
-    replace = (gt >= 0) & ~present
-    priors = priors.clone()
-    priors[..., -1] = torch.where(replace, gt, priors[..., -1])
-    return priors
+    """Put the ground-truth priors into the top-k (training; paper: "inject one-to-many
+    ground-truth correspondences"). ``gt`` (n, L, r) destinations, -1 = none (or (n, L): one
+    each). The result holds every ground-truth destination (r <= k) and fills the remaining
+    slots with the best predicted priors not among them, without duplicates."""
+    if gt.dim() == priors.dim() - 1:
+        gt = gt[..., None]
+    k = priors.shape[-1]
+    if gt.shape[-1] > k:
+        raise ValueError(f"{gt.shape[-1]} ground-truth priors per token do not fit the top-{k}")
+    predicted_new = ~(priors[..., :, None] == gt[..., None, :]).any(-1)
+    cat = torch.cat([gt, priors], dim=-1)
+    valid = torch.cat([gt >= 0, predicted_new], dim=-1)
+    order = torch.argsort((~valid).to(torch.int8), dim=-1, stable=True)[..., :k]
+    return torch.gather(cat, -1, order)
