@@ -174,6 +174,31 @@ def test_training_outputs_and_gradients():
     assert model.low_level_encoder.conv.weight.grad is not None
 
 
+def test_points_keep_subpixel_precision_under_bf16_autocast():
+    """Mixed precision must not round the refined points: bf16 has 1-px steps in [256, 512)."""
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    img = torch.rand(1, 1, 320, 448)
+    data = {"image0": img, "image1": torch.roll(img, (3, 5), dims=(2, 3))}
+    with torch.no_grad():
+        ref = model(data)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            mixed = model(data)
+    assert mixed["points1"].dtype == torch.float32 and mixed["fine_cls_sim"].dtype == torch.float32
+    far = ref["points1"][:, 0] >= 256
+    assert far.sum() > 10
+    assert ((mixed["points1"][:, 0] % 1) != 0).float().mean() > 0.9  # not whole pixels
+    # where bf16 kept the same coarse and pixel-level decisions, the points agree to ~0.01 px
+    key = lambda o: {tuple(c) + tuple(f): p for c, f, p in zip(o["coarse_indices"].T.tolist(),
+                                                               o["fine_cls_indices"][1:].T.tolist(),
+                                                               o["points1"].tolist())}
+    a, b = key(ref), key(mixed)
+    common = sorted(set(a) & set(b))
+    assert len(common) >= 10  # random weights: many near-ties flip under bf16
+    diff = np.abs(np.array([a[k] for k in common]) - np.array([b[k] for k in common]))
+    assert np.median(diff) < 0.1
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_fp16_cuda_path():
     m32 = CasPMatcher("random", resize_max=320, threshold=0.0, device="cuda", mixed_precision=None)
