@@ -30,8 +30,8 @@ class WeightsEntry:
 WEIGHTS: dict[str, WeightsEntry] = {
     # project-trained lite model, shipped inside the package (see weights/README.md)
     "casp_hloc_lite": WeightsEntry(
-        "casp_hloc_lite_v2_fp16.pth",
-        "a512ffe0cf54473fa5dcc079394391a08f17c939eed7560ac623632abb74277f", "casp_lite",
+        "casp_hloc_lite_v3_fp16.pth",
+        "0f2c4304114ac9a62f93f6c0a44a6592cab7d5c754ee24fd05c3ca464a1c59c0", "casp_lite",
         "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing",
         preliminary=True),
     # official checkpoints (full model), distributed by the CasP authors through their demo only
