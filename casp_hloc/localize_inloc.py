@@ -140,10 +140,10 @@ def lift_matches(dataset_dir: Path, retrieval: dict[str, list[str]], ff, fm,
     return out
 
 
-def correspondences(retrieved: list[str], lifted: dict) -> dict:
-    """Concatenate one query's lifted pairs in retrieval order: 2D query keypoints (N,2),
-    floor-frame 3D points (N,3), per-cutout counts (``{"p2d", "p3d", "db", "num_matches",
-    "skipped"}``)."""
+def correspondences(lifted: list[tuple[str, dict]]) -> dict:
+    """Concatenate one query's ``(cutout, lifted pair)`` list (retrieval order): 2D query
+    keypoints (N,2), floor-frame 3D points (N,3), per-cutout counts (``{"p2d", "p3d", "db",
+    "num_matches", "skipped"}``)."""
     p2d, p3d, used, skipped = [], [], [], []
     num_matches = 0
     for r, pair in lifted:
@@ -199,7 +199,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                 w, h = _image_size(ff, dataset_dir, q)
                 cam = query_camera(w, h)
                 cam["params"][0] = conf["focal_ratio"] * max(w, h)
-                corr = correspondences(retrieved, [(r, lifted.pop((q, r))) for r in retrieved])
+                corr = correspondences([(r, lifted.pop((q, r))) for r in retrieved])
                 log.update({"camera": cam, "num_matches": corr["num_matches"],
                             "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
                             "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})

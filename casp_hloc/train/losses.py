@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from .supervision import FINE_GRID
+
 loss_defaults = {
     "temperature": 0.1,  # dual-softmax temperature of both coarse stages
     "w16": 0.5,
@@ -90,8 +92,6 @@ def subpixel_l2_all(homography: torch.Tensor, coarse1: torch.Tensor, warp: torch
 def warped_grid(homography: torch.Tensor, coarse1: torch.Tensor) -> torch.Tensor:
     """(M, 64, 2) image-1 positions of the 64 image-0 fine grid points under the (M, 3, 3) window
     homographies, for 1/8 image-1 token centres ``coarse1`` (M, 2), full-resolution pixels."""
-    from .supervision import FINE_GRID
-
     g = torch.as_tensor(FINE_GRID, dtype=torch.float32, device=homography.device)
     p0 = torch.cat([2 + g / 2, torch.ones_like(g[:, :1])], dim=-1)            # (64, 3)
     q = torch.einsum("mij,pj->mpi", homography.float(), p0)

@@ -75,15 +75,12 @@ def lr_at(step: int, conf: dict, segment: dict | None = None) -> float:
     extension continues at the learning rate it stopped at instead of jumping back up.
     """
     base, warm, total = conf["lr"], max(1, conf["warmup_steps"]), max(1, conf["max_steps"])
-    lo = base * conf["min_lr_ratio"]
-    if segment is not None:
-        s0, top = int(segment["start_step"]), float(segment["start_lr"])
-        t = min(1.0, max(0.0, (step - s0) / max(1, total - s0)))
-        return lo + 0.5 * (top - lo) * (1 + math.cos(math.pi * t))
-    if step < warm:
+    if segment is None and step < warm:
         return base * (step + 1) / warm
-    t = min(1.0, (step - warm) / max(1, total - warm))
-    return lo + 0.5 * (base - lo) * (1 + math.cos(math.pi * t))
+    s0, top = (warm, base) if segment is None else (int(segment["start_step"]), float(segment["start_lr"]))
+    t = min(1.0, max(0.0, (step - s0) / max(1, total - s0)))
+    lo = base * conf["min_lr_ratio"]
+    return lo + 0.5 * (top - lo) * (1 + math.cos(math.pi * t))
 
 
 def build_model(conf: dict):

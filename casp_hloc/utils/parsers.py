@@ -1,4 +1,5 @@
-"""Readers for hloc's text formats: pairs files, retrieval lists, image lists with intrinsics.
+"""Readers (and the pairs writer) for hloc's text formats: pairs files, retrieval lists, image
+lists with intrinsics.
 
 Image names are POSIX paths relative to the image root; no coordinates are read here (camera
 parameters are passed through in COLMAP's own order and convention).
@@ -6,8 +7,8 @@ parameters are passed through in COLMAP's own order and convention).
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 import os
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np

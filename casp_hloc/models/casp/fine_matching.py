@@ -86,8 +86,8 @@ class FineMatching(nn.Module):
         fine_cls_biases0/1 (M,2) offsets in full-res pixels."""
         m, c = w0.shape[:2]
         with full_precision(w0):  # logits reach ~250: bf16 would round them to whole units
-            w0, w1 = w0.to(self.grid.dtype), w1.to(self.grid.dtype)
-            g = self.grid.to(w0.dtype)
+            g = self.grid
+            w0, w1 = w0.to(g.dtype), w1.to(g.dtype)
             norm = (g / 4).reshape(1, self.window_size, self.window_size, 2).expand(m, -1, -1, -1)
             f0 = F.grid_sample(w0, norm, mode="bilinear", align_corners=True).flatten(2)
             f1 = F.grid_sample(w1, norm, mode="bilinear", align_corners=True).flatten(2)
