@@ -223,3 +223,27 @@ def test_cpu_bf16_autocast_trains(photos, tmp_path):
     assert all(np.isfinite(r["loss"]) and r["grad_norm"] > 0 for r in rec)
     with pytest.raises(ValueError, match="cpu_amp"):
         main(merge(conf, {"cpu_amp": "fp16"}), photos, tmp_path / "bad", max_steps=1, device="cpu")
+
+
+def test_freeze_keeps_the_coarse_part_fixed_and_trains_the_fine_stage(photos, tmp_path):
+    coarse = ["low_level_encoder", "high_level_encoder", "coarse_module", "coarse_matching"]
+    conf = merge(default_conf, {**TINY, "freeze": coarse})
+    first = main(merge(default_conf, TINY), photos, tmp_path / "a", max_steps=1, num_threads=1)
+    before = _weights(first)
+    out = main(conf, photos, tmp_path / "b", max_steps=3, init_weights=export(first, tmp_path / "w.pth"),
+               num_threads=1)
+    after = _weights(out)
+    changed = {k for k in before if not torch.equal(before[k].half().float(), after[k].float())}
+    # frozen: weights and BatchNorm running statistics bit-identical to the (fp16) start
+    assert not {k for k in changed if k.split(".")[0] in coarse}, sorted(changed)[:5]
+    assert any(k.startswith("fine_preprocess.") for k in changed)
+    assert any(k.startswith("fine_reg_matching.") for k in changed)
+    # everything frozen: no step has a trainable term; the run skips the updates and finishes
+    everything = [n for n, _ in build_model(conf).named_children()]
+    out = main(merge(default_conf, {**TINY, "freeze": everything}), photos, tmp_path / "d", max_steps=2,
+               init_weights=tmp_path / "w.pth", num_threads=1)
+    ck = torch.load(out, map_location="cpu", weights_only=False)
+    assert ck["step"] == 2 and not ck["optimizer"]["state"]
+    with pytest.raises(ValueError, match="unknown model modules"):
+        main(merge(default_conf, {**TINY, "freeze": ["backbone"]}), photos, tmp_path / "c", max_steps=1,
+             num_threads=1)

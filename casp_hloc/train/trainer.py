@@ -42,6 +42,8 @@ default_conf = {
     "weight_decay": 0.05,
     "grad_clip": 1.0,
     "max_fine": 128,  # GT coarse matches per pair sent to the fine stage
+    "freeze": [],  # top-level model modules kept fixed (weights and BatchNorm statistics), e.g. the
+                   # coarse part for a fine-stage-only phase: no backward through them (faster steps)
     "num_workers": 0,  # data worker processes (0: in the training process); any value gives the same batches
     "loss": dict(loss_defaults),
     "seed": 0,
@@ -88,6 +90,22 @@ def build_model(conf: dict):
 
     cfg = casp_config(conf["model"], **conf["model_overrides"]) if conf["model_overrides"] else casp_config(conf["model"])
     return CasP(cfg)
+
+
+def freeze_modules(model: torch.nn.Module, names) -> list[str]:
+    """Fix the parameters of the named top-level modules (``requires_grad=False``) and put their
+    BatchNorm layers in eval mode (call again after every ``model.train()``). Returns the names."""
+    children = dict(model.named_children())
+    unknown = [n for n in names if n not in children]
+    if unknown:
+        raise ValueError(f"freeze: unknown model modules {unknown}; the model has {sorted(children)}")
+    for n in names:
+        for p in children[n].parameters():
+            p.requires_grad_(False)
+        for m in children[n].modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+    return list(names)
 
 
 def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None):
@@ -278,6 +296,10 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     acc: dict[str, list[float]] = {}
     stopped_by_budget = False
     model.train()
+    if conf["freeze"]:
+        freeze_modules(model, conf["freeze"])
+        n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
+        logger.info("Frozen modules %s: %d trainable parameters", conf["freeze"], n_train)
     stop = {"signal": None}
     old_handler = None
     if threading.current_thread() is threading.main_thread():  # SIGTERM: finish the step, save, exit
@@ -307,6 +329,8 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):
                 logger.warning("Non-finite loss at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
+            elif not loss.requires_grad:  # nothing trainable was supervised (e.g. frozen coarse, no fine match)
+                logger.debug("No trainable term at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
             else:
                 if scaler is not None:
                     scaler.scale(loss).backward()
