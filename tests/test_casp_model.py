@@ -207,3 +207,22 @@ def test_fp16_cuda_path():
     r32, r16 = m32.match(a, b), m16.match(a, b)
     assert r16["keypoints0"].dtype == np.float32
     assert abs(len(r16["scores"]) - len(r32["scores"])) <= 0.2 * len(r32["scores"]) + 5
+
+
+def test_degenerate_window_homography_falls_back_to_a_translation():
+    """A regressed quadrilateral with three collinear corners makes the 8x8 DLT system singular
+    (the official code raises and loses the pair): that match gets its mean corner shift as a
+    translation, the others are solved as usual, and gradients stay finite."""
+    from casp_hloc.models.casp.fine_matching import perspective_from_corners
+
+    src = torch.tensor([[0.0, 0], [4, 0], [0, 4], [4, 4]]).expand(3, 4, 2)
+    disp = torch.stack([torch.zeros(4, 2),                                        # identity
+                        torch.tensor([[1.0, 1], [-3, 1], [1, -3], [-3, -3]]),     # all corners -> (1, 1)
+                        torch.tensor([[0.3, 0.1], [0, 0], [0, 0], [0, 0]])]).requires_grad_(True)
+    H = perspective_from_corners(src, src + disp)
+    torch.testing.assert_close(H[0], torch.eye(3))
+    torch.testing.assert_close(H[1], torch.tensor([[1.0, 0, -1], [0, 1, -1], [0, 0, 1]]))
+    q = H[2] @ torch.tensor([0.0, 0.0, 1.0])
+    torch.testing.assert_close(q[:2] / q[2], torch.tensor([0.3, 0.1]))      # corner (0,0) -> its target
+    H.sum().backward()
+    assert torch.isfinite(disp.grad).all()

@@ -121,7 +121,9 @@ class UpdateBlock(nn.Module):
 
 
 def perspective_from_corners(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
-    """(M,4,2) -> (M,3,3) homographies with h33 = 1 (8x8 DLT solve)."""
+    """(M,4,2) -> (M,3,3) homographies with h33 = 1 (8x8 DLT solve). A degenerate quadrilateral
+    (singular system; the official code raises there and loses the whole pair) gets the
+    translation by its mean corner displacement instead."""
     x, y = src[..., 0], src[..., 1]
     u, v = dst[..., 0], dst[..., 1]
     one, zero = torch.ones_like(x), torch.zeros_like(x)
@@ -129,7 +131,17 @@ def perspective_from_corners(src: torch.Tensor, dst: torch.Tensor) -> torch.Tens
     rows_v = torch.stack([zero, zero, zero, x, y, one, -x * v, -y * v], dim=-1)
     a = torch.stack([rows_u, rows_v], dim=2).reshape(-1, 8, 8)
     b = torch.stack([u, v], dim=2).reshape(-1, 8, 1)
-    h = torch.linalg.solve(a, b)[..., 0]
+    h, info = torch.linalg.solve_ex(a, b)
+    bad = (info != 0) | ~torch.isfinite(h).all(dim=(1, 2))
+    if bool(bad.any()):  # degenerate corners (3 collinear): the mean corner shift as a translation
+        # solve again with those systems replaced by the identity, so that no NaN reaches backward
+        eye = torch.eye(8, device=a.device, dtype=a.dtype).expand_as(a)
+        h = torch.linalg.solve(torch.where(bad[:, None, None], eye, a), torch.where(bad[:, None, None], 0, b))
+        t = (dst - src).mean(dim=1)
+        shift = torch.stack([one[:, 0], zero[:, 0], t[:, 0], zero[:, 0], one[:, 0], t[:, 1],
+                             zero[:, 0], zero[:, 0]], dim=-1)
+        h = torch.where(bad[:, None, None], shift[..., None], h)
+    h = h[..., 0]
     return torch.cat([h, torch.ones_like(h[:, :1])], dim=-1).reshape(-1, 3, 3)
 
 
