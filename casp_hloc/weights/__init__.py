@@ -30,8 +30,8 @@ class WeightsEntry:
 WEIGHTS: dict[str, WeightsEntry] = {
     # project-trained lite model, shipped inside the package (see weights/README.md)
     "casp_hloc_lite": WeightsEntry(
-        "casp_hloc_lite_v3_fp16.pth",
-        "0f2c4304114ac9a62f93f6c0a44a6592cab7d5c754ee24fd05c3ca464a1c59c0", "casp_lite",
+        "casp_hloc_lite_v4_fp16.pth",
+        "c421e10d08d607d4cafacd4886c5789babaf68d7d5e846e591e7c7bd6c1fd0e2", "casp_lite",
         "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing",
         preliminary=True),
     # official checkpoints (full model), distributed by the CasP authors through their demo only
