@@ -31,7 +31,7 @@ def run(weights: str, photos: Path, pairs: int, seed: int, size: int) -> dict:
     from casp_hloc.train import supervision
     from casp_hloc.train.data import HomographyPairs, collate
     from casp_hloc.train.losses import warped_grid
-    from casp_hloc.train.trainer import build_model, default_conf
+    from casp_hloc.train.trainer import batchnorm_eval, build_model, default_conf
     from casp_hloc.weights import infer_model_name, load_state_dict, resolve_weights
 
     path, _ = resolve_weights(weights)
@@ -40,16 +40,14 @@ def run(weights: str, photos: Path, pairs: int, seed: int, size: int) -> dict:
     model = build_model(conf)
     model.load_state_dict(sd)
     model.train()  # training path: ground-truth coarse matches feed the fine stage
-    for m in model.modules():  # but inference BatchNorm statistics
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.eval()
+    batchnorm_eval(model)  # but inference BatchNorm statistics
     data = HomographyPairs(photos, conf["homography"], length=10**6)
     rng = np.random.default_rng(seed)
     errors: dict[str, list[torch.Tensor]] = {"regressed": [], "identity": [], "translation oracle": []}
     shifts = []
     for index in rng.choice(len(data), pairs, replace=False):
         batch = collate([data[int(index)]])
-        spv = supervision.build(batch["samples"], data.size, max_fine=None, rng=np.random.default_rng(seed))
+        spv = supervision.build(batch["samples"], data.size, max_fine=None)  # every GT match
         if spv["spv_coarse_indices"].shape[1] == 0:
             continue
         inputs = {"image0": batch["image0"], "image1": batch["image1"],

@@ -92,6 +92,13 @@ def build_model(conf: dict):
     return CasP(cfg)
 
 
+def batchnorm_eval(module: torch.nn.Module) -> None:
+    """Put every BatchNorm layer of ``module`` in eval mode (running statistics used, not updated)."""
+    for m in module.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
 def freeze_modules(model: torch.nn.Module, names) -> list[str]:
     """Fix the parameters of the named top-level modules (``requires_grad=False``) and put their
     BatchNorm layers in eval mode (call again after every ``model.train()``). Returns the names."""
@@ -100,11 +107,8 @@ def freeze_modules(model: torch.nn.Module, names) -> list[str]:
     if unknown:
         raise ValueError(f"freeze: unknown model modules {unknown}; the model has {sorted(children)}")
     for n in names:
-        for p in children[n].parameters():
-            p.requires_grad_(False)
-        for m in children[n].modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                m.eval()
+        children[n].requires_grad_(False)
+        batchnorm_eval(children[n])
     return list(names)
 
 

@@ -137,9 +137,8 @@ def perspective_from_corners(src: torch.Tensor, dst: torch.Tensor) -> torch.Tens
         # solve again with those systems replaced by the identity, so that no NaN reaches backward
         eye = torch.eye(8, device=a.device, dtype=a.dtype).expand_as(a)
         h = torch.linalg.solve(torch.where(bad[:, None, None], eye, a), torch.where(bad[:, None, None], 0, b))
-        t = (dst - src).mean(dim=1)
-        shift = torch.stack([one[:, 0], zero[:, 0], t[:, 0], zero[:, 0], one[:, 0], t[:, 1],
-                             zero[:, 0], zero[:, 0]], dim=-1)
+        shift = a.new_tensor([1.0, 0, 0, 0, 1, 0, 0, 0]).repeat(len(a), 1)
+        shift[:, [2, 5]] = (dst - src).mean(dim=1)                  # h13, h23 = mean corner shift
         h = torch.where(bad[:, None, None], shift[..., None], h)
     h = h[..., 0]
     return torch.cat([h, torch.ones_like(h[:, :1])], dim=-1).reshape(-1, 3, 3)
