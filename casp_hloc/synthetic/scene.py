@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -478,14 +479,34 @@ class Scene:
 
 
 # ----------------------------------------------------------------------------- scene builder
-def _quad(rng, origin, eu, ev, density, name, max_tex=1024):
+def photo_texture(rng: np.random.Generator, photos: Sequence[np.ndarray], width: int, height: int) -> np.ndarray:
+    """A (height, width, 3) uint8 texture cut from a random photo: a random crop of the texture's
+    aspect ratio (at least a quarter of the photo's short side), area-resized, random flip."""
+    photo = photos[int(rng.integers(len(photos)))]
+    if photo.ndim == 2:
+        photo = np.repeat(photo[:, :, None], 3, axis=2)
+    ph, pw = photo.shape[:2]
+    aspect = width / height
+    ch = rng.uniform(0.25, 1.0) * min(ph, pw / aspect)
+    cw = ch * aspect
+    x0, y0 = rng.uniform(0, pw - cw), rng.uniform(0, ph - ch)
+    crop = photo[int(y0): int(y0 + ch), int(x0): int(x0 + cw)]
+    interp = cv2.INTER_AREA if crop.shape[1] > width else cv2.INTER_LINEAR
+    tex = cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=interp)
+    if rng.random() < 0.5:
+        tex = tex[:, ::-1]
+    return np.ascontiguousarray(tex.astype(np.uint8))
+
+
+def _quad(rng, origin, eu, ev, density, name, max_tex=1024, photos=None):
     eu, ev = np.asarray(eu, np.float64), np.asarray(ev, np.float64)
     tw = int(np.clip(np.linalg.norm(eu) * density, 32, max_tex))
     th = int(np.clip(np.linalg.norm(ev) * density, 32, max_tex))
-    return Quad(np.asarray(origin, np.float64), eu, ev, make_texture(rng, tw, th), name)
+    tex = make_texture(rng, tw, th) if not photos else photo_texture(rng, photos, tw, th)
+    return Quad(np.asarray(origin, np.float64), eu, ev, tex, name)
 
 
-def _box(rng, center_xy, size, yaw, density, name, z0=0.0):
+def _box(rng, center_xy, size, yaw, density, name, z0=0.0, photos=None):
     sx, sy, sz = size
     c, s = np.cos(yaw), np.sin(yaw)
     ax = np.array([c, s, 0.0]) * sx
@@ -499,21 +520,24 @@ def _box(rng, center_xy, size, yaw, density, name, z0=0.0):
         (base + ax, ay, az),            # right
         (base + az, ax, ay),            # top
     ]
-    return [_quad(rng, o, u, v, density, f"{name}_f{i}") for i, (o, u, v) in enumerate(faces)]
+    return [_quad(rng, o, u, v, density, f"{name}_f{i}", photos=photos) for i, (o, u, v) in enumerate(faces)]
 
 
 def make_scene(seed: int = 0, num_boxes: int = 5, texture_density: float = 96.0,
-               room: float = 7.0, wall_height: float = 4.0) -> Scene:
+               room: float = 7.0, wall_height: float = 4.0, photos: Sequence[np.ndarray] | None = None,
+               light=None) -> Scene:
     """A deterministic textured scene: ground (2*room square), three walls (back, left,
     right, ``wall_height`` high) and ``num_boxes`` random boxes near the origin, one of
-    them raised on another for depth variety. ``texture_density`` = texels per metre."""
+    them raised on another for depth variety. ``texture_density`` = texels per metre.
+    ``photos`` (uint8 gray or RGB arrays): textures are crops of these instead of procedural;
+    ``light``: the light direction (default: the Scene's)."""
     rng = np.random.default_rng(seed)
     r, hgt, d = room, wall_height, texture_density
     quads = [
-        _quad(rng, (-r, -r, 0), (2 * r, 0, 0), (0, 2 * r, 0), d / 2, "ground"),
-        _quad(rng, (-r, r, hgt), (2 * r, 0, 0), (0, 0, -hgt), d, "wall_back"),
-        _quad(rng, (-r, -r, hgt), (0, 2 * r, 0), (0, 0, -hgt), d, "wall_left"),
-        _quad(rng, (r, r, hgt), (0, -2 * r, 0), (0, 0, -hgt), d, "wall_right"),
+        _quad(rng, (-r, -r, 0), (2 * r, 0, 0), (0, 2 * r, 0), d / 2, "ground", photos=photos),
+        _quad(rng, (-r, r, hgt), (2 * r, 0, 0), (0, 0, -hgt), d, "wall_back", photos=photos),
+        _quad(rng, (-r, -r, hgt), (0, 2 * r, 0), (0, 0, -hgt), d, "wall_left", photos=photos),
+        _quad(rng, (r, r, hgt), (0, -2 * r, 0), (0, 0, -hgt), d, "wall_right", photos=photos),
     ]
     placed = []
     for b in range(num_boxes):
@@ -523,13 +547,13 @@ def make_scene(seed: int = 0, num_boxes: int = 5, texture_density: float = 96.0,
             if all(np.linalg.norm(cxy - p) > 1.4 for p, _ in placed):
                 break
         yaw = rng.uniform(0, np.pi / 2)
-        quads += _box(rng, cxy, size, yaw, d, f"box{b}")
+        quads += _box(rng, cxy, size, yaw, d, f"box{b}", photos=photos)
         placed.append((cxy, size))
     if placed:  # a smaller box on top of the first one
         (cxy, size) = placed[0]
         top = rng.uniform([0.3, 0.3, 0.3], [0.6, 0.6, 0.7])
-        quads += _box(rng, cxy, top, rng.uniform(0, np.pi / 2), d, "box_top", z0=size[2])
-    return Scene(quads)
+        quads += _box(rng, cxy, top, rng.uniform(0, np.pi / 2), d, "box_top", z0=size[2], photos=photos)
+    return Scene(quads) if light is None else Scene(quads, light=light)
 
 
 def write_images(scene: Scene, views: list[View], image_dir: Path, supersample: int = 2,

@@ -325,13 +325,24 @@ class SyntheticScenePairs(PairDataset):
     """
 
     def __init__(self, size: Sequence[int] = (256, 192), num_scenes: int = 4, views_per_scene: int = 12,
-                 seed: int = 0, photometric_aug: bool = True, supersample: int = 1, length: int | None = None):
+                 seed: int = 0, photometric_aug: bool = True, supersample: int = 1, length: int | None = None,
+                 photo_dir: str | Path | None = None, max_photos: int = 64):
         from ..synthetic import make_scene, random_views
 
         self.size = _check_size(size)
         self.seed, self.photometric_aug, self.supersample = seed, photometric_aug, supersample
         w, h = self.size
-        self.scenes = [make_scene(seed=seed + k) for k in range(num_scenes)]
+        photos = None
+        if photo_dir is not None:  # textures cut from real photos, a light direction per scene
+            files = _list_images(Path(photo_dir))
+            pick = np.random.default_rng(seed).permutation(len(files))[:max_photos]
+            photos = [_bounded(read_image(files[i], grayscale=True), 768) for i in sorted(pick)]
+        self.scenes = []
+        for k in range(num_scenes):
+            light = None
+            if photos is not None:
+                light = np.random.default_rng([seed, k, 7]).normal(0, 1, 3) * [1, 1, 0.5] + [0, 0, 0.8]
+            self.scenes.append(make_scene(seed=seed + k, photos=photos, light=light))
         self.views = [random_views(views_per_scene, seed=seed + 1000 + k, width=w, height_px=h)
                       for k in range(num_scenes)]
         self.pairs = [(k, a, b) for k in range(num_scenes) for a in range(views_per_scene)
@@ -368,6 +379,32 @@ class SyntheticScenePairs(PairDataset):
             "T_0to1": torch.from_numpy(T),
             "name": f"synthetic{k}:{va.name}-{vb.name}",
         }
+
+
+def _bounded(img: np.ndarray, max_side: int) -> np.ndarray:
+    s = max_side / max(img.shape[:2])
+    if s >= 1:
+        return img
+    return cv2.resize(img, (round(img.shape[1] * s), round(img.shape[0] * s)), interpolation=cv2.INTER_AREA)
+
+
+class MixedPairs(PairDataset):
+    """Homography pairs with a fraction ``p`` of the items replaced by 3D scene pairs: item
+    ``index`` comes from ``other`` when a hash of ``(seed, index)`` falls below ``p`` (a pure
+    function of the index, so resumed and multi-worker runs see the same items)."""
+
+    def __init__(self, base: PairDataset, other: PairDataset, p: float, seed: int = 0):
+        if tuple(base.size) != tuple(other.size):
+            raise ValueError(f"mixed datasets need one training size, got {base.size} and {other.size}")
+        self.base, self.other, self.p, self.seed = base, other, float(p), int(seed)
+        self.size = base.size
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int) -> dict:
+        u = np.random.default_rng([self.seed, int(index), 99]).random()
+        return self.other[int(index)] if u < self.p else self.base[int(index)]
 
 
 def _sample_depth(depth: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -21,8 +21,9 @@ import torch
 
 from ..conf import fingerprint, merge
 from . import supervision
-from .data import HomographyPairs, MegaDepthPairs, SyntheticScenePairs, collate, homography_defaults
+from .data import HomographyPairs, MegaDepthPairs, MixedPairs, SyntheticScenePairs, collate, homography_defaults
 from .losses import casp_loss, loss_defaults
+from .teachers import distill_defaults
 
 logger = logging.getLogger("casp_hloc")
 
@@ -32,7 +33,10 @@ default_conf = {
     "dataset": "homography",  # "homography" | "megadepth" | "synthetic"
     "homography": dict(homography_defaults),
     "megadepth": {"size": (320, 256), "min_overlap": 0.1, "max_overlap": 0.7, "max_pairs_per_scene": None},
-    "synthetic": {"size": (256, 192), "num_scenes": 8, "views_per_scene": 16},
+    "synthetic": {"size": (256, 192), "num_scenes": 8, "views_per_scene": 16,
+                  "photo_textures": False},  # textures cut from the data_dir photos (else procedural)
+    "mix_synthetic": 0.0,  # homography dataset: fraction of pairs replaced by 3D scene pairs
+                           # (rendered at the homography size, real parallax and occlusion)
     "pairs_per_photo": 1000,  # virtual dataset length = photos * this (homography)
     "batch_size": 1,
     "lr": 3e-4,  # batch 1: 1e-3 was measured to diverge in the first 100 steps
@@ -46,6 +50,7 @@ default_conf = {
                    # coarse part for a fine-stage-only phase: no backward through them (faster steps)
     "num_workers": 0,  # data worker processes (0: in the training process); any value gives the same batches
     "loss": dict(loss_defaults),
+    "distill": dict(distill_defaults),  # teacher feature distillation (training only, the train extra)
     "seed": 0,
     "amp": "bf16",  # CUDA only: "bf16" | "fp16" | None
     "cpu_amp": None,  # CPU autocast: "bf16" pays off on CPUs with AMX / AVX512-BF16 (1.35x here), None: float32
@@ -113,9 +118,18 @@ def freeze_modules(model: torch.nn.Module, names) -> list[str]:
 
 
 def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None):
+    syn = conf["synthetic"]
+
+    def scenes(size) -> SyntheticScenePairs:
+        return SyntheticScenePairs(size=size, num_scenes=syn["num_scenes"], views_per_scene=syn["views_per_scene"],
+                                   seed=conf["seed"], photo_dir=data_dir if syn["photo_textures"] else None)
+
     if conf["dataset"] == "homography":
         files = HomographyPairs(data_dir, conf["homography"]).files
-        return HomographyPairs(data_dir, conf["homography"], length=len(files) * conf["pairs_per_photo"])
+        base = HomographyPairs(data_dir, conf["homography"], length=len(files) * conf["pairs_per_photo"])
+        if conf["mix_synthetic"] > 0:
+            return MixedPairs(base, scenes(base.size), conf["mix_synthetic"], conf["seed"])
+        return base
     if conf["dataset"] == "megadepth":
         if scene_info_dir is None:
             raise ValueError("dataset 'megadepth' needs scene_info_dir (LoFTR-style scene-info .npz folder)")
@@ -124,8 +138,34 @@ def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None
                               max_overlap=m["max_overlap"], max_pairs_per_scene=m["max_pairs_per_scene"],
                               seed=conf["seed"])
     if conf["dataset"] == "synthetic":
-        return SyntheticScenePairs(seed=conf["seed"], **conf["synthetic"])
+        return scenes(syn["size"])
     raise ValueError(f"Unknown dataset '{conf['dataset']}' (homography | megadepth | synthetic)")
+
+
+def build_distillation(conf: dict, model: torch.nn.Module, dev: torch.device):
+    """``(teacher, heads)`` for ``conf['distill']`` (both None when no teacher is set)."""
+    d = conf["distill"]
+    if not d["teacher"]:
+        return None, None
+    from .teachers import DistillHeads, load_teacher, student_channels
+
+    teacher = load_teacher(d["teacher"]).to(dev)
+    heads = DistillHeads(student_channels(model, d["levels"]), teacher.channels).to(dev)
+    logger.info("Distilling %s into CasP levels %s (weight %g)", d["teacher"], list(d["levels"]), d["weight"])
+    return teacher, heads
+
+
+def distillation_loss(teacher, heads, data: dict, out: dict, dconf: dict, logs: dict) -> torch.Tensor:
+    """Weighted sum of the per-level cosine losses; adds ``dist<stride>`` terms to ``logs``."""
+    from .teachers import student_maps
+
+    target = torch.cat([teacher(data["image0"]), teacher(data["image1"])])
+    losses = heads(student_maps(out, dconf["levels"]), target)
+    for s, v in losses.items():
+        logs[f"dist{s}"] = float(v)
+    total = sum(losses.values())
+    logs["loss"] = logs["loss"] + dconf["weight"] * float(total)
+    return dconf["weight"] * total
 
 
 def batch_indices(step: int, n: int, batch_size: int, seed: int) -> list[int]:
@@ -228,7 +268,9 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
 
     _set_seeds(conf["seed"])
     model = build_model(conf).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=conf["lr"], weight_decay=conf["weight_decay"])
+    teacher, heads = build_distillation(conf, model, dev)
+    params = list(model.parameters()) + ([] if heads is None else list(heads.parameters()))
+    opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
     step = 0
     segment = None  # lr schedule segment of an extended run (see lr_at)
     if init_weights is not None and not (resume and ckpt_path.exists()):
@@ -258,6 +300,8 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             raise ValueError(f"{ckpt_path} was trained with another conf (fingerprint {fingerprint(old)} != "
                              f"{fingerprint(new)}); pass overwrite=True to continue anyway")
         model.load_state_dict(ckpt["model"])
+        if heads is not None:
+            heads.load_state_dict(ckpt["distill_heads"])
         opt.load_state_dict(ckpt["optimizer"])
         step = int(ckpt["step"])
         segment = ckpt.get("lr_segment")
@@ -288,6 +332,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     def save() -> None:
         _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "conf": conf,
                       "lr_segment": segment,
+                      **({} if heads is None else {"distill_heads": heads.state_dict()}),
                       "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                               "python": random.getstate()}}, ckpt_path)
         _atomic_save(fp16_state_dict(model), run_dir / "latest_fp16.pth")
@@ -330,6 +375,8 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
                 out = model(data)
             loss, logs = casp_loss(out, spv, conf["loss"])
+            if teacher is not None:
+                loss = loss + distillation_loss(teacher, heads, data, out, conf["distill"], logs)
             opt.zero_grad(set_to_none=True)
             if not torch.isfinite(loss):
                 logger.warning("Non-finite loss at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
