@@ -162,7 +162,7 @@ def distillation_loss(teacher, heads, data: dict, out: dict, dconf: dict, logs: 
     target = torch.cat([teacher(data["image0"]), teacher(data["image1"])])
     losses = heads(student_maps(out, dconf["levels"]), target)
     for s, v in losses.items():
-        logs[f"dist{s}"] = float(v)
+        logs[f"dist{s}"] = float(v.detach())
     total = sum(losses.values())
     logs["loss"] = logs["loss"] + dconf["weight"] * float(total)
     return dconf["weight"] * total
