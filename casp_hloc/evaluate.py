@@ -24,6 +24,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .utils.poses import Pose, qvec_to_rotmat, read_poses
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -194,8 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-if __name__ == "__main__":
-    args = build_parser().parse_args()
+def cli(argv=None) -> dict:
+    args = parse_args(build_parser(), argv)
     rep = evaluate(args.results, args.ground_truth, args.thresholds)
     main(**vars(args))
     print(f"Recall {format_recall(rep)}: {rep['num_localized']} / {rep['num_queries']} localized")
+    return rep
+
+
+if __name__ == "__main__":
+    run_cli_main(cli)

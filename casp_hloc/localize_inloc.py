@@ -41,6 +41,7 @@ from .utils import h5
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.localization import previous_run_done, run_cli, write_outputs
+from .utils.cli import run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -253,4 +254,4 @@ def cli(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

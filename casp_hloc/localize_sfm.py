@@ -35,6 +35,7 @@ from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.localization import previous_run_done, run_cli, write_outputs
+from .utils.cli import run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -239,4 +240,4 @@ def cli(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

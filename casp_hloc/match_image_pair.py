@@ -15,6 +15,7 @@ import numpy as np
 
 from .utils.image import read_image
 from .utils.viz import draw_matches, save_image
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -70,10 +71,10 @@ def cli(argv=None) -> None:
     parser.add_argument("--demo", action="store_true",
                         help="match a synthetic pair rendered by the project itself")
     parser.add_argument("--device", default=None, help="torch device, default: cuda if available")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     out = main(**vars(args))
     print(f"wrote {out}")
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

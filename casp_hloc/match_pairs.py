@@ -23,11 +23,18 @@ and the query side gets the sub-pixel points.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import datetime
+import functools
+import hashlib
 import json
 import logging
 import os
 import shutil
+import signal
+import sys
+import threading
 import time
 import types
 from pathlib import Path
@@ -43,6 +50,8 @@ from . import merge_keypoints as mk
 from .conf import fingerprint, merge, parse_overrides
 from .matchers import CasPMatcher
 from .utils import h5
+from .utils import io
+from .utils.cli import parse_args, run as run_cli_main
 from .utils.image import network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
@@ -133,9 +142,31 @@ def _identity(x):
     return x
 
 
-def _worker_init(_):
+def _worker_init(parent_pid: int, _worker_id: int) -> None:
     import cv2
     cv2.setNumThreads(1)
+    die_with_parent(parent_pid)
+
+
+def die_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """End this (worker) process when ``parent_pid`` dies, also by SIGKILL: the kernel's
+    parent-death signal on Linux, and a watchdog thread polling the parent pid everywhere."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch():
+        while True:
+            time.sleep(poll_s)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
 
 
 class _SizeDataset(torch.utils.data.Dataset):
@@ -183,7 +214,7 @@ def _loader(dataset, num_workers: int):
     # already used them (and CUDA forbids fork); workers only need numpy + cv2.
     return torch.utils.data.DataLoader(
         dataset, batch_size=None, shuffle=False, num_workers=num_workers, collate_fn=_identity,
-        worker_init_fn=_worker_init if num_workers else None,
+        worker_init_fn=functools.partial(_worker_init, os.getpid()) if num_workers else None,
         multiprocessing_context="spawn" if num_workers else None)
 
 
@@ -225,26 +256,50 @@ def _check_images(names: Sequence[str], image_dir: Path, dist: _Dist, num_worker
     return {n: tuple(merged[n]) for n in names}
 
 
-def _fixed_keypoints(features_ref, names: set[str], existing_features: Path | None):
-    """Fixed keypoints, scores and sizes of the images that have them (refs, then output file)."""
-    paths = []
-    if features_ref is not None:
-        paths += [Path(p) for p in (features_ref if isinstance(features_ref, (list, tuple))
-                                    else [features_ref])]
-    if existing_features is not None:
-        paths.append(existing_features)
-    fixed: dict[str, tuple] = {}
+def _read_features(paths: Sequence[Path], names: set[str]) -> dict[str, tuple]:
+    """(keypoints, scores, image_size) of the images of ``names`` found in ``paths`` (the first
+    file that has an image wins)."""
+    found: dict[str, tuple] = {}
     for path in paths:
         with h5.open_h5(path) as f:
-            for name in sorted(names - set(fixed)):
+            for name in sorted(names - set(found)):
                 obj = f.get(name)
                 if isinstance(obj, h5py.Group) and h5.KEYPOINTS in obj:
-                    fixed[name] = (h5.read_keypoints(f, name), h5.read_scores(f, name),
+                    found[name] = (h5.read_keypoints(f, name), h5.read_scores(f, name),
                                    h5.read_image_size(f, name))
-    return fixed
+    return found
+
+
+def _ref_paths(features_ref) -> list[Path]:
+    if features_ref is None:
+        return []
+    return [Path(p) for p in (features_ref if isinstance(features_ref, (list, tuple))
+                              else [features_ref])]
+
+
+def check_pair_keys(pairs: Sequence[tuple[str, str]], source) -> None:
+    """Refuse two pairs that share a matches key (hloc's pair keys flatten ``/`` to ``-``, so
+    ``a.jpg sub/x.jpg`` and ``a.jpg sub-x.jpg`` would overwrite each other), naming both."""
+    owner: dict[str, tuple[str, str]] = {}
+    for a, b in pairs:
+        keys = {h5.names_to_pair(a, b), h5.names_to_pair(b, a)}
+        if len(keys) == 1:
+            raise ValueError(f"{source}: the names of pair '{a} {b}' flatten to the same key "
+                             f"{next(iter(keys))!r} in both orders (hloc flattens '/' to '-' in "
+                             "pair keys), so its orientation would be lost: rename one image")
+        for key in keys:
+            other = owner.get(key)
+            if other is not None and other != (a, b):
+                raise ValueError(
+                    f"{source}: pairs '{other[0]} {other[1]}' and '{a} {b}' map to the same "
+                    f"matches key {key!r} (hloc flattens '/' to '-' in pair keys); rename one "
+                    "of the images")
+            owner[key] = (a, b)
 
 
 def _existing_pairs(matches: Path, pairs) -> set[int]:
+    """Indices of the pairs already stored in ``matches`` (raises naming both pairs when a key
+    of the file holds another pair than the one asked for)."""
     with h5.open_h5(matches) as f:
         return {i for i, (a, b) in enumerate(pairs) if _pair_in(f, a, b)}
 
@@ -252,6 +307,8 @@ def _existing_pairs(matches: Path, pairs) -> set[int]:
 def _pair_in(f, a, b) -> bool:
     try:
         h5.find_pair(f, a, b)
+    except h5.PairKeyCollision:
+        raise
     except ValueError:
         return False
     return True
@@ -268,6 +325,34 @@ def _check_provenance(path: Path, conf_fp: str, overwrite: bool) -> None:
             "replace it, or choose another --export_dir / output name.")
 
 
+def _check_outputs_agree(features: Path, matches: Path, pairs, done: set[int]) -> None:
+    """The pairs already in ``matches`` index the keypoints of ``features``: refuse a matches file
+    made with another (or a missing) features file instead of skipping its pairs."""
+    if not matches.exists():
+        return
+    with h5.open_h5(matches) as fm:
+        has_pairs = bool(done) or len(fm.keys()) > 0
+    if not has_pairs:
+        return
+    hint = ("give the features file it was made with (--features), another --matches / "
+            "--export_dir, or --overwrite to recompute both")
+    if not features.exists():
+        raise ValueError(f"{matches} holds matches that index the keypoints of a features file, "
+                         f"but {features} does not exist: {hint}")
+    prov_f, prov_m = h5.read_provenance(features) or {}, h5.read_provenance(matches) or {}
+    fid_f, fid_m = prov_f.get("features_id"), prov_m.get("features_id")
+    if fid_f is not None and fid_m is not None and fid_f != fid_m:
+        raise ValueError(f"{matches} was made with another features file than {features} "
+                         f"(features id {fid_m}, that file's: {fid_f}): {hint}")
+    names = sorted({n for i in done for n in pairs[i]})
+    with h5.open_h5(features) as ff:
+        lacking = [n for n in names if not (isinstance(ff.get(n), h5py.Group)
+                                            and h5.KEYPOINTS in ff[n])]
+    if lacking:
+        raise ValueError(f"{matches} holds pairs of {len(lacking)} image(s) that have no keypoints "
+                         f"in {features} (e.g. {', '.join(lacking[:5])}): {hint}")
+
+
 def _make_batches(pairs, sizes, batch_size: int) -> list[list[int]]:
     """Deterministic batches: pairs grouped by network sizes (file order within a group)."""
     groups: dict[tuple, list[int]] = {}
@@ -281,13 +366,24 @@ def _make_batches(pairs, sizes, batch_size: int) -> list[list[int]]:
 
 
 def _finish_commit(journal: Path) -> None:
-    """Complete an interrupted final replace (outputs are only ever changed by os.replace)."""
-    if not journal.exists():
+    """Complete an interrupted final replace (outputs are only ever changed by os.replace of
+    fsync-ed temporary files listed, durably, in the journal first)."""
+    entries = io.read_json(journal, "commit journal")
+    if entries is None:
+        if journal.exists():  # empty / torn: the replace never started, the outputs are intact
+            journal.unlink()
         return
-    for tmp, final in json.loads(journal.read_text()):
+    valid = isinstance(entries, list) and all(
+        isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) for x in e) for e in entries)
+    if not valid:
+        logger.warning("Ignoring the malformed commit journal %s", journal)
+        journal.unlink()
+        return
+    for tmp, final in entries:
         if Path(tmp).exists():
-            os.replace(tmp, final)
+            io.replace(tmp, final)
     journal.unlink()
+    io.fsync_dir(journal.parent)
 
 
 def _build_matcher(weights, device, model_conf) -> CasPMatcher:
@@ -297,6 +393,27 @@ def _build_matcher(weights, device, model_conf) -> CasPMatcher:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return CasPMatcher(weights=weights, device=device, **model_conf)
+
+
+@contextlib.contextmanager
+def _own_outputs(outputs: Sequence[Path], dist: "_Dist"):
+    """Rank 0 holds the lock of the output set for the whole run; every rank learns whether it
+    got it (a refusal ends all ranks with the same message)."""
+    lock = io.OutputLock(outputs, "match_pairs run")
+    error = None
+    if dist.rank == 0:
+        try:
+            lock.acquire()
+        except (io.OutputsBusyError, OSError) as err:
+            error = str(err)
+    errors = [e for e in dist.gather(error) if e]
+    if errors:
+        lock.release()
+        raise io.OutputsBusyError(errors[0])
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 # ----------------------------------------------------------------------------- main
@@ -311,15 +428,20 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         pairs: hloc pairs file (``name0 name1`` per line, names relative to ``image_dir``).
         image_dir: image root.
         export_dir: where default-named outputs go (needed unless both paths are given).
-        matches, features: explicit output paths. An existing features file that was made with
-            the same conf is extended: its images keep their keypoints (reference mode); pairs
-            already in an existing matches file are skipped.
+        matches, features: explicit output paths. Existing outputs made with the same conf are
+            extended: pairs already in the matches file are skipped; images that already have
+            keypoints in the features file keep them (positions, order, indices) and gain new
+            keypoints, appended, where the new matches do not snap to an existing one, so every
+            matches file made with that features file stays valid. A matches file that indexes
+            another (or a missing) features file is refused.
         features_ref: feature file(s) whose keypoints are kept fixed (localization against a
             mapping; copied bit-identically); other images are queries, kept raw.
         max_kps: keypoint cap per image in mapping mode; None = the conf's, 0 = no cap.
         overwrite: replace outputs (and raw results) made with another conf or weights.
         weights: CasP weights (None = shipped default, a path, a name, or "random" for tests).
     Keypoints are original-image pixels with pixel centres at integers (hloc convention).
+    One run at a time owns an output set: a second run on the same features or matches file is
+    refused while the first one runs.
     """
     conf = merge(default_conf, conf)
     pairs, image_dir = Path(pairs), Path(image_dir)
@@ -335,19 +457,29 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             raise ValueError("Give export_dir or an explicit matches path")
         matches = Path(export_dir) / f"{conf['output']}_{pairs.stem}.h5"
     features, matches = Path(features), Path(matches)
+    if features.absolute() == matches.absolute():
+        raise ValueError(f"The features and matches outputs must be different files: {features}")
     if not image_dir.is_dir():
         raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
     pair_list = parse_pairs(pairs)
+    check_pair_keys(pair_list, pairs)
     raw_dir = matches.parent / (matches.name + ".raw")
     journal = raw_dir / "commit.json"
 
     dist = _Dist()
     try:
-        if dist.rank == 0:
-            _finish_commit(journal)
-        dist.barrier()
-        return _run(conf, pair_list, pairs, image_dir, features, matches, features_ref, max_kps,
-                    overwrite, weights, raw_dir, journal, dist)
+        with _own_outputs([features, matches], dist):
+            if dist.rank == 0:
+                _finish_commit(journal)
+            dist.barrier()
+            out = _run(conf, pair_list, pairs, image_dir, features, matches, features_ref,
+                       max_kps, overwrite, weights, raw_dir, journal, dist)
+            if dist.rank == 0:
+                absent = [str(p) for p in out if not p.exists()]
+                if absent:  # never report an output that is not there
+                    raise RuntimeError(f"Internal error: output(s) {', '.join(absent)} missing "
+                                       "after the run")
+            return out
     finally:
         dist.close()
 
@@ -355,6 +487,8 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
 def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref, max_kps,
          overwrite, weights, raw_dir, journal, dist: _Dist) -> tuple[Path, Path]:
     done_pairs = set() if overwrite or not matches.exists() else _existing_pairs(matches, pair_list)
+    if not overwrite:
+        _check_outputs_agree(features, matches, pair_list, done_pairs)
     todo = [p for i, p in enumerate(pair_list) if i not in done_pairs]
     if done_pairs:
         logger.info("%d of %d pairs are already in %s", len(done_pairs), len(pair_list), matches)
@@ -374,9 +508,13 @@ def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref
         return features, matches
 
     existing = features if features.exists() and not overwrite else None
-    fixed = _fixed_keypoints(features_ref, set(names), existing)
-    # Feed an image with fixed keypoints first (CasP's lattice side), else keep the file order.
-    records_order = [(b, a) if (b in fixed and a not in fixed) else (a, b) for a, b in todo]
+    # Fixed keypoints: the references' (never change); grown: the output file's (keep theirs,
+    # gain new ones where new matches do not snap to them).
+    fixed = _read_features(_ref_paths(features_ref), set(names))
+    grown = _read_features([existing], set(names) - set(fixed)) if existing else {}
+    has_kps = set(fixed) | set(grown)
+    # Feed an image with keypoints first (CasP's lattice side), else keep the file order.
+    records_order = [(b, a) if (b in has_kps and a not in has_kps) else (a, b) for a, b in todo]
     swapped = [o != p for o, p in zip(records_order, todo)]
     net = {n: network_size(*sizes[n], matcher.conf["resize_max"], 32, matcher.conf["resize_force"])
            for n in names}
@@ -413,11 +551,15 @@ def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref
     if missing:
         raise RuntimeError(f"{len(missing)} pairs have no raw results in {raw_dir} (a process "
                            "died?); rerun the same command to finish them")
+    prov_f = (h5.read_provenance(existing) or {}) if existing is not None else {}
+    features_id = prov_f.get("features_id") or hashlib.sha256(
+        json.dumps([conf_fp, records_order]).encode()).hexdigest()[:16]
+    meta = io.read_json(raw_dir / "meta.json", "raw store meta") or {}
     provenance = {"fingerprint": conf_fp, "matcher_fingerprint": store.fingerprint,
-                  "weights": json.loads((raw_dir / "meta.json").read_text()).get("weights"),
+                  "weights": meta.get("weights"), "features_id": features_id,
                   "conf": results_conf, "max_kps": max_kps, "casp_hloc": __version__}
-    _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, matches, conf,
-                   max_kps, provenance, existing, overwrite, journal)
+    _merge_outputs(index, records_order, swapped, todo, sizes, fixed, grown, features, matches,
+                   conf, max_kps, provenance, existing, overwrite, journal, raw_dir)
     if not conf["keep_raw"]:
         shutil.rmtree(raw_dir, ignore_errors=True)
     return features, matches
@@ -445,19 +587,45 @@ def _match(matcher, store: RawStore, batches, records_order, image_dir, num_work
                 count / max(elapsed, 1e-9))
 
 
-def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, matches, conf,
-                   max_kps, provenance, existing, overwrite, journal):
+_IDS_PREFIX = "casp_ids_"
+
+
+def _space_needed(records_order, index, fixed, grown, copies: Sequence[Path]) -> int:
+    """Upper estimate of the bytes the merge writes: copies of the outputs it extends, the
+    keypoint-id spill file, new keypoints and the (gzip-compressed) matches0 of every pair."""
+    num_obs: dict[str, int] = {}
+    total = 0
+    for a, b in records_order:
+        m = index[(a, b)].num_matches
+        total += m
+        num_obs[a] = num_obs.get(a, 0) + m
+        num_obs[b] = num_obs.get(b, 0) + m
+    kps = {n: (len(fixed[n][0]) if n in fixed else
+               len(grown[n][0]) + num_obs[n] if n in grown else num_obs[n]) for n in num_obs}
+    need = sum(p.stat().st_size for p in copies if p.exists())
+    need += 8 * total                                  # ids spill file (int32 per side)
+    need += 12 * sum(kps[n] for n in num_obs if n not in fixed)  # keypoints + scores
+    need += sum(kps[a] for a, _ in records_order)      # matches0 + scores0, ~8x compressed
+    need += 4096 * (len(records_order) + len(num_obs))  # groups, attributes, metadata
+    return need
+
+
+def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, grown, features, matches,
+                   conf, max_kps, provenance, existing, overwrite, journal, raw_dir):
     tmp_f = features.with_name(features.name + ".tmp")
     tmp_m = matches.with_name(matches.name + ".tmp")
-    for tmp, final in ((tmp_f, features), (tmp_m, matches)):
-        tmp.unlink(missing_ok=True)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if final.exists() and not overwrite:
-            shutil.copyfile(final, tmp)  # extend a copy: the original stays intact until replaced
-    in_existing = set()
-    if existing is not None:
-        with h5.open_h5(existing) as f:
-            in_existing = {n for n in fixed if n in f}
+    for stale in raw_dir.glob(_IDS_PREFIX + "*.bin"):  # left by a merge that was killed
+        stale.unlink()
+    copies = [final for final in (features, matches) if final.exists() and not overwrite]
+    need = _space_needed(records_order, index, fixed, grown, copies)
+    free = io.free_bytes(matches.parent)
+    if features.parent != matches.parent:
+        free = min(free, io.free_bytes(features.parent))
+    if free < need:
+        raise OSError(f"Not enough free space to write {features} and {matches}: the merge needs "
+                      f"about {io.human_bytes(need)}, {io.human_bytes(free)} available in "
+                      f"{matches.parent}. Free some space and rerun (the raw matches in "
+                      f"{raw_dir} are kept, nothing is recomputed).")
     recs = [mk.PairRecord(a, b, index[(a, b)].num_matches, s)
             for (a, b), s in zip(records_order, swapped)]
     refs = [index[k] for k in records_order]
@@ -466,7 +634,14 @@ def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, 
         scales.setdefault(a, ref.scale0)
         scales.setdefault(b, ref.scale1)
     reader = RawReader()
+    current = [tmp_f]
     try:
+        for tmp, final in ((tmp_f, features), (tmp_m, matches)):
+            current[0] = tmp
+            tmp.unlink(missing_ok=True)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if final in copies:
+                shutil.copyfile(final, tmp)  # extend a copy: the original stays intact
         with h5py.File(tmp_f, "a", libver="latest") as ff, \
                 h5py.File(tmp_m, "a", libver="latest") as fm:
             def read_side(p, side):
@@ -474,11 +649,16 @@ def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, 
                 return (kp0 if side == 0 else kp1), sc
 
             def write_features(name, kpts, kp_scores):
-                if name in in_existing:
-                    return  # already in the (copied) output file, untouched
+                current[0] = tmp_f
                 if name in fixed:
+                    if name in ff:
+                        return  # already in the (copied) output file, untouched
                     kpts, kp_scores, size = fixed[name]
                     size = size or sizes[name]
+                elif name in grown:
+                    if len(kpts) == len(grown[name][0]):
+                        return  # nothing new: the copied group stays as it is
+                    size = grown[name][2] or sizes[name]
                 else:
                     size = sizes[name]
                 if kp_scores is None:
@@ -486,17 +666,33 @@ def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, 
                 h5.write_features(ff, name, kpts, kp_scores, size)
 
             def write_matches(a, b, m0, s0):
+                current[0] = tmp_m
                 h5.write_matches(fm, a, b, m0, s0)
 
             stats = mk.merge(recs, read_side, scales, write_features, write_matches,
                              conf=conf["merge"], max_kps=max_kps,
                              fixed={n: v[0] for n, v in fixed.items()} if fixed else None,
-                             tmp_dir=matches.parent)
+                             extend={n: v[:2] for n, v in grown.items()} if grown else None,
+                             tmp_dir=raw_dir)
+            current[0] = tmp_m
+            if matches in copies:  # pairs stored before whose first image gained keypoints
+                _pad_grown(fm, grown, stats["keypoints"])
+            current[0] = tmp_f
             h5.write_provenance(ff, provenance)
             h5.write_provenance(fm, provenance)
+        io.fsync_file(tmp_f)
+        io.fsync_file(tmp_m)
+    except (OSError, RuntimeError) as err:
+        tmp_f.unlink(missing_ok=True)
+        tmp_m.unlink(missing_ok=True)
+        detail = str(err).split("\n")[0]
+        raise OSError(f"Writing {current[0]} failed: {detail} ({io.human_bytes(io.free_bytes(matches.parent))} "
+                      f"free in {matches.parent}, about {io.human_bytes(need)} needed). The outputs "
+                      f"are unchanged; the raw matches in {raw_dir} are kept: fix the cause and "
+                      "rerun.") from err
     finally:
         reader.close()
-    journal.write_text(json.dumps([[str(tmp_f), str(features)], [str(tmp_m), str(matches)]]))
+    io.write_json(journal, [[str(tmp_f), str(features)], [str(tmp_m), str(matches)]])
     _finish_commit(journal)
     kps = np.array(list(stats["keypoints"].values()))
     logger.info("Wrote %s (%d images, %.0f keypoints/image) and %s (%d pairs, %d matches, %.0f "
@@ -504,12 +700,27 @@ def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, features, 
                 len(todo), stats["matches"], stats["matches"] / max(len(todo), 1))
 
 
+def _pad_grown(fm, grown, num_kps) -> None:
+    """Keep ``matches0`` full length for the pairs of the extended matches file that this run did
+    not write, where their first image gained keypoints."""
+    flat = {name.replace("/", "-"): name for name in grown
+            if num_kps.get(name, 0) > len(grown[name][0])}
+    for top, name in flat.items():
+        if top not in fm or not isinstance(fm[top], h5py.Group):
+            continue
+        for sub in list(fm[top].keys()):
+            key = f"{top}/{sub}"
+            if h5.MATCHES0 in fm[key]:
+                h5.pad_matches(fm, key, num_kps[name])
+
+
 # ----------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m casp_hloc.match_pairs", description=__doc__.split("\n")[0],
-        epilog="Trailing key=value arguments override conf entries, e.g. model.threshold=0.3 "
-               "merge.cell_size=2 batch_size=8.")
+        epilog="key=value arguments (anywhere on the command line) override conf entries, e.g. "
+               "model.threshold=0.3 merge.cell_size=2 batch_size=8. --verbose: tracebacks on "
+               "errors.")
     parser.add_argument("--images", dest="image_dir", type=Path, required=True,
                         help="image root; pair names are relative to it")
     parser.add_argument("--pairs", type=Path, required=True, help="pairs file")
@@ -531,13 +742,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> tuple[Path, Path]:
-    args = vars(build_parser().parse_args(argv))
+    args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     refs = args.pop("features_ref")
     return main(conf, features_ref=refs[0] if refs and len(refs) == 1 else refs, **args)
 
 
-if __name__ == "__main__":
-    feats, matches_path = cli()
+def _cli_main(argv) -> tuple[Path, Path]:
+    feats, matches_path = cli(argv)
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"features: {feats}\nmatches:  {matches_path}")
+    return feats, matches_path
+
+
+if __name__ == "__main__":
+    run_cli_main(_cli_main)

@@ -27,6 +27,10 @@ continuous sub-pixel positions. The merge exploits this:
   ``match_pairs`` feeds the fixed image as CasP's first (lattice) input, so database observations sit
   on the database lattice, where the mapping keypoints were merged, and the query side gets the
   refined sub-pixel points.
+* Extending existing outputs (``extend``): an image that already has keypoints keeps them as they
+  are (positions, order, indices); its new observations snap to them within ``max_error`` and the
+  rest become new keypoints, made as above, appended after the existing ones. Matches that index
+  the existing keypoints therefore stay valid.
 * ``raw_refined``: an image that is only ever CasP's second (refined) input keeps each raw
   observation as its own keypoint, no cell averaging across pairs (InLoc's cutouts: no tracks are
   built, so nothing is gained by merging and up to half a cell of precision would be lost).
@@ -225,6 +229,17 @@ class IdsStore:
         self.close()
 
 
+def _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw: bool, method: str):
+    """Keypoints for observations that no existing keypoint takes: (K, 2), (K,), ids (N,)."""
+    if raw:
+        return raw_keypoints(xy, w, max_kps)
+    if method == "hloc":
+        kpts, ids = merge_image_hloc_style(xy, w, conf.get("hloc_cell_size", 8),
+                                           conf.get("hloc_max_error", 2), max_kps)
+        return kpts, np.ones(len(kpts), np.float32), ids
+    return merge_image(xy, w, lattice, scale, conf, max_kps)
+
+
 @dataclass
 class PairRecord:
     """One matched pair as CasP saw it: ``name0`` is the lattice (first) input, ``name1`` the
@@ -242,6 +257,7 @@ def merge(pairs: Sequence[PairRecord],
           write_matches: Callable[[str, str, np.ndarray, np.ndarray], None],
           conf: Mapping | None = None, max_kps: int | None = None,
           fixed: Mapping[str, np.ndarray] | None = None,
+          extend: Mapping[str, tuple[np.ndarray, np.ndarray | None]] | None = None,
           images: Iterable[str] | None = None, tmp_dir: Path | None = None,
           progress: bool = True, method: str = "casp") -> dict:
     """Streaming merge of all pairs (see the module docstring).
@@ -257,6 +273,12 @@ def merge(pairs: Sequence[PairRecord],
             in the pairs-file orientation.
         fixed: image name -> fixed keypoints (reference mode); other images are queries kept raw.
             ``None`` = mapping mode (every image merged).
+        extend: image name -> (keypoints (K, 2), scores (K,) or None) of images that already have
+            keypoints which may grow (extending existing outputs): observations snap to the nearest
+            existing keypoint within ``max_error``; the others make new keypoints (as the image
+            would get without ``extend``: merged, or raw in reference mode) appended after the K
+            existing ones, which keep their positions, order and indices. With ``max_kps`` the
+            total is capped (existing keypoints always stay).
         images: order in which images are processed (default: sorted names).
         method: "casp" (this module's merge) or "hloc" (the quantising baseline, for comparisons;
             ``conf`` then needs ``hloc_cell_size`` / ``hloc_max_error`` or uses 8 / 2 px).
@@ -284,18 +306,30 @@ def merge(pairs: Sequence[PairRecord],
             lattice = np.concatenate([np.full(len(c[1]), side == 0) for c, (_, side)
                                       in zip(chunks, occ)]) if chunks else np.zeros(0, bool)
             scale = np.asarray(scales[name], np.float64)
+            radius = float(conf["max_error"]) * float(scale.mean())
+            # queries in reference mode, and refined-only images with raw_refined, stay raw
+            raw = fixed is not None or bool(conf["raw_refined"] and not lattice.any())
             if fixed is not None and name in fixed:
                 kpts = fixed[name]
-                ids = snap_to_fixed(xy, kpts, float(conf["max_error"]) * float(scale.mean()))
+                ids = snap_to_fixed(xy, kpts, radius)
                 kp_scores = None
-            elif fixed is not None or (conf["raw_refined"] and not lattice.any()):
-                kpts, kp_scores, ids = raw_keypoints(xy, w, max_kps)
-            elif method == "hloc":
-                kpts, ids = merge_image_hloc_style(xy, w, conf.get("hloc_cell_size", 8),
-                                                   conf.get("hloc_max_error", 2), max_kps)
-                kp_scores = np.ones(len(kpts), np.float32)
+            elif extend is not None and name in extend:
+                base, base_scores = extend[name]
+                base = np.asarray(base, np.float32).reshape(-1, 2)
+                ids = snap_to_fixed(xy, base, radius)
+                rest = np.flatnonzero(ids < 0)
+                cap = None if max_kps is None else max(0, max_kps - len(base))
+                new, new_scores, new_ids = _new_keypoints(
+                    xy[rest], w[rest], lattice[rest], scale, conf, cap, raw, method)
+                ids[rest] = np.where(new_ids >= 0, new_ids + len(base), -1)
+                if base_scores is None:
+                    base_scores = np.ones(len(base), np.float32)
+                kpts = np.concatenate([base, new]) if len(new) else base
+                kp_scores = (np.concatenate([np.asarray(base_scores, np.float32), new_scores])
+                             if len(new) else base_scores)
             else:
-                kpts, kp_scores, ids = merge_image(xy, w, lattice, scale, conf, max_kps)
+                kpts, kp_scores, ids = _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw,
+                                                      method)
             write_features(name, kpts, kp_scores)
             num_kps[name] = len(kpts)
             start = 0

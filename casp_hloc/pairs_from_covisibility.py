@@ -17,6 +17,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from . import colmap
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -57,5 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def cli(argv=None) -> Path:
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
+
+
 if __name__ == "__main__":
-    main(**vars(build_parser().parse_args()))
+    run_cli_main(cli)

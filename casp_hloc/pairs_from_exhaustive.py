@@ -13,6 +13,7 @@ from pathlib import Path
 
 from .utils import h5
 from .utils.parsers import parse_image_list, write_pairs
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -88,5 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def cli(argv=None) -> Path:
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
+
+
 if __name__ == "__main__":
-    main(**vars(build_parser().parse_args()))
+    run_cli_main(cli)

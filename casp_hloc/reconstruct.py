@@ -43,6 +43,7 @@ from .conf import merge, parse_overrides, to_json
 from .pairs_from_exhaustive import list_images
 from .triangulation import import_features_and_matches, move_model
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -338,7 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path | None:
-    args = vars(build_parser().parse_args(argv))
+    args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     try:
         out = main(conf=conf, **args)
@@ -353,4 +354,4 @@ def cli(argv=None) -> Path | None:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

@@ -27,6 +27,7 @@ from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .utils import h5
 from .utils.parsers import parse_pairs, write_pairs
+from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -269,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    args = vars(build_parser().parse_args(argv))
+    args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     out = main(conf=conf, **args)
     stats = json.loads((out / "triangulation.json").read_text())["stats"]
@@ -280,4 +281,4 @@ def cli(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

@@ -236,15 +236,20 @@ def test_reference_mode_keeps_database_and_raw_queries(scene, tmp_path):
             i = pos[tuple(pq)]
             assert np.linalg.norm(db_raw[i] - pd) <= radius + 1e-4
 
-    # hloc style: an existing output features file is extended, its images stay fixed
+    # hloc style: an existing output features file is extended; its keypoints stay as they are
+    # (new ones may be appended), the query is a new image of the extended set
     append_f = tmp_path / "feats_append.h5"
     shutil.copyfile(feats, append_f)
-    f2, _ = match_pairs.main(small_conf(), loc_pairs, query_dir, features=append_f,
-                             matches=tmp_path / "loc2.h5", weights="random")
+    f2, m2 = match_pairs.main(small_conf(), loc_pairs, query_dir, features=append_f,
+                              matches=tmp_path / "loc2.h5", weights="random")
     assert sorted(list_h5_names(f2)) == sorted(NAMES + ["q.jpg"])
     for name in NAMES:
-        assert np.array_equal(get_keypoints(f2, name), get_keypoints(feats, name))
-    np.testing.assert_array_equal(get_keypoints(f2, "q.jpg"), kq)
+        before = get_keypoints(feats, name)
+        assert np.array_equal(get_keypoints(f2, name)[:len(before)], before)
+    for db in ["a.jpg", "sub/c.png"]:
+        m, _ = get_matches(m2, "q.jpg", db)
+        assert len(m) > 0 and m[:, 0].max() < len(get_keypoints(f2, "q.jpg"))
+        assert m[:, 1].max() < len(get_keypoints(f2, db))
 
 
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"

@@ -37,6 +37,7 @@ import numpy as np
 from .common import (build_cached, colmap_binary_counts, default_root, generated_by,
                      generator_parser, overlap_scores, photometric, pose_lines,
                      write_colmap_binary, write_image, write_text)
+from ..utils.cli import parse_args, run as run_cli_main
 
 GENERATOR_VERSION = 1
 MODEL_DIR = "3D-models/aachen_v_1_1"
@@ -281,5 +282,11 @@ def build_parser():
     return generator_parser("python -m casp_hloc.datasets.aachen", "Generate the embedded mini Aachen-like dataset.", VARIANTS)
 
 
+def cli(argv=None):
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
+
+
 if __name__ == "__main__":
-    print(main(**vars(build_parser().parse_args())))
+    run_cli_main(cli)

@@ -38,6 +38,7 @@ import numpy as np
 
 from .common import (build_cached, default_root, generated_by, generator_parser, overlap_scores,
                      photometric, pose_lines, write_image, write_text)
+from ..utils.cli import parse_args, run as run_cli_main
 
 GENERATOR_VERSION = 1
 QUERY_DIR = "query/iphone7"
@@ -319,5 +320,11 @@ def build_parser():
     return generator_parser("python -m casp_hloc.datasets.inloc", "Generate the embedded mini InLoc-like dataset.", VARIANTS)
 
 
+def cli(argv=None):
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
+
+
 if __name__ == "__main__":
-    print(main(**vars(build_parser().parse_args())))
+    run_cli_main(cli)

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from ..utils.image import read_image
 from .common import CaspEval, SiftMatcher, eval_parser, method_summary, result_table, timed_match, write_result
+from ..utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -132,9 +133,9 @@ def table(result: dict) -> str:
 def cli(argv=None) -> None:
     p = eval_parser("python -m casp_hloc.eval.relpose", __doc__.split("\n\n")[0], 0.5,
                     "pixels (divided by the mean focal)")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
     print(table(main(**vars(args))))
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

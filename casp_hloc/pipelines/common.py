@@ -13,6 +13,7 @@ from typing import Any, Iterator, Mapping
 from ..conf import fingerprint, merge, parse_overrides, to_json
 from ..evaluate import THRESHOLDS, evaluate
 from ..utils.poses import read_poses
+from ..utils.cli import parse_args
 
 logger = logging.getLogger("casp_hloc")
 
@@ -164,7 +165,7 @@ def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_co
 def run_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
     """Parse ``argv``, fold trailing ``key=value`` overrides into the resolved preset, run
     ``main`` and print the summary."""
-    args = vars(parser.parse_args(argv))
+    args = vars(parse_args(parser, argv))
     overrides = parse_overrides(args.pop("overrides"))
     if overrides:
         mini = args["dataset"] is None or is_mini(args["dataset"])

@@ -33,6 +33,7 @@ from ..datasets.common import read_manifest
 from ..utils.parsers import parse_pairs
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
                      run_cli)
+from ..utils.cli import run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -143,7 +144,7 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, pairs: Pa
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m casp_hloc.pipelines.inloc", description=__doc__.split("\n")[0],
-        epilog="Trailing key=value arguments override the conf, e.g. matcher.model.resize_max=1280 "
+        epilog="key=value arguments (anywhere on the command line) override the conf, e.g. matcher.model.resize_max=1280 "
                "localization.ransac.max_error=48. Without --dataset the embedded mini dataset is "
                "used (generated on first use) and recall is printed.")
     parser.add_argument("--dataset", type=Path, default=None,
@@ -163,4 +164,4 @@ def cli(argv=None) -> Path:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..conf import merge, parse_overrides
 from .trainer import confs, default_conf, export, main
+from ..utils.cli import parse_args, run as run_cli_main
 
 
 def cli(argv=None) -> None:
@@ -29,7 +30,7 @@ def cli(argv=None) -> None:
     p.add_argument("--export_checkpoint", type=Path, default=None,
                    help="only export this checkpoint to --export_path (no training)")
     p.add_argument("overrides", nargs="*", help="conf overrides key.sub=value, e.g. lr=5e-4 homography.size=[320,320]")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
     if args.export_checkpoint is not None:
         if args.export_path is None:
             p.error("--export_checkpoint needs --export_path")
@@ -46,4 +47,4 @@ def cli(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

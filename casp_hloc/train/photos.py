@@ -25,6 +25,8 @@ from pathlib import Path
 
 import cv2
 
+from ..utils.cli import parse_args, run as run_cli_main
+
 logger = logging.getLogger("casp_hloc")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -125,11 +127,11 @@ def cli(argv=None) -> Path:
     p.add_argument("--deb_dir", type=Path, default=None, help="folder of .deb files (default: OUT/../debs)")
     p.add_argument("--download", action="store_true", help="apt-get download the missing packages")
     p.add_argument("--max_side", type=int, default=1600, help="downscale packaged photos to this long side")
-    args = p.parse_args(argv)
+    args = parse_args(p, argv)
     out = main(**vars(args))
     print(out)
     return out
 
 
 if __name__ == "__main__":
-    cli()
+    run_cli_main(cli)

@@ -36,6 +36,11 @@ MATCHES0 = "matches0"
 MATCHING_SCORES0 = "matching_scores0"
 _COMPRESS_MIN = 256  # matches0 at least this long are stored gzip-compressed
 _PROVENANCE_ATTR = "casp_hloc"  # root attribute: JSON with the conf/weights fingerprint
+_NAMES_ATTR = "names"  # pair group attribute: JSON [name0, name1] (the unflattened names)
+
+
+class PairKeyCollision(ValueError):
+    """Two different pairs of image names map to the same matches key (hloc's ``/`` -> ``-``)."""
 
 
 @contextlib.contextmanager
@@ -72,6 +77,18 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
+def stored_pair_names(hfile: h5py.File, key: str) -> tuple[str, str] | None:
+    """The (name0, name1) recorded in the group of ``key`` by :func:`write_matches`, or None
+    (files written by hloc or by older versions do not record them)."""
+    raw = hfile[key].attrs.get(_NAMES_ATTR)
+    if raw is None:
+        return None
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    names = json.loads(raw)
+    return str(names[0]), str(names[1])
+
+
 def _has_pair_group(hfile: h5py.File, key: str) -> bool:
     # A pair exists when its group holds matches0 (a bare parent group of a nested key does not count
     # as a pair; raw casp_hloc groups never live in a matches file).
@@ -96,6 +113,13 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     )
     for key, reverse in candidates:
         if _has_pair_group(hfile, key):
+            stored = stored_pair_names(hfile, key)
+            expected = (name1, name0) if reverse else (name0, name1)
+            if stored is not None and stored != expected:
+                raise PairKeyCollision(
+                    f"Pair {(name0, name1)} and the pair {stored} stored in "
+                    f"{_file_name(hfile)} share the matches key {key!r} (hloc flattens '/' to "
+                    "'-' in pair keys): rename one of the images")
             return key, reverse
     raise ValueError(
         f"Could not find pair {(name0, name1)} in {_file_name(hfile)} under any of the keys "
@@ -192,7 +216,8 @@ def read_image_size(path, name: str) -> tuple[int, int] | None:
 # ------------------------------------------------------------------------------------ matches
 def write_matches(path, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray,
                   num_keypoints1: int | None = None) -> None:
-    """Write (overwrite) pair (name0, name1) under the new-format key.
+    """Write (overwrite) pair (name0, name1) under the new-format key, recording both names in
+    the group's ``names`` attribute (readers check it to detect key collisions; hloc ignores it).
 
     ``matches0`` (K0,) must cover every keypoint of ``name0`` (-1 = unmatched); stored int32.
     ``scores0`` (K0,) stored float32. ``num_keypoints1`` (optional) validates the indices.
@@ -221,6 +246,31 @@ def write_matches(path, name0: str, name1: str, matches0: np.ndarray, scores0: n
         group.create_dataset(MATCHES0, data=matches0.astype(np.int32, copy=False), **filters)
         group.create_dataset(MATCHING_SCORES0, data=scores0.astype(np.float32, copy=False),
                              **filters)
+        group.attrs[_NAMES_ATTR] = json.dumps([name0, name1])
+
+
+def pad_matches(path, key: str, num_keypoints0: int) -> bool:
+    """Extend ``matches0`` / ``matching_scores0`` of pair group ``key`` with -1 / 0 to
+    ``num_keypoints0`` entries (the first image gained keypoints); True when it changed."""
+    with open_h5(path, "a") as hfile:
+        group = hfile[key]
+        matches0 = group[MATCHES0][()]
+        if len(matches0) >= num_keypoints0:
+            return False
+        scores0 = (group[MATCHING_SCORES0][()] if MATCHING_SCORES0 in group
+                   else np.zeros(len(matches0), np.float32))
+        extra = num_keypoints0 - len(matches0)
+        matches0 = np.concatenate([matches0.astype(np.int32), np.full(extra, -1, np.int32)])
+        scores0 = np.concatenate([scores0.astype(np.float32), np.zeros(extra, np.float32)])
+        attrs = dict(group.attrs)
+        filters = {"compression": "gzip", "compression_opts": 1, "shuffle": True} \
+            if matches0.size >= _COMPRESS_MIN else {}
+        group = _replace_group(hfile, key)
+        group.create_dataset(MATCHES0, data=matches0, **filters)
+        group.create_dataset(MATCHING_SCORES0, data=scores0, **filters)
+        for k, v in attrs.items():
+            group.attrs[k] = v
+    return True
 
 
 def get_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
@@ -240,10 +290,13 @@ def get_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def has_pair(path, name0: str, name1: str) -> bool:
-    """True when the pair is stored in either order / key format."""
+    """True when the pair is stored in either order / key format (raises
+    :class:`PairKeyCollision` when its key holds another pair)."""
     with open_h5(path) as hfile:
         try:
             find_pair(hfile, name0, name1)
+        except PairKeyCollision:
+            raise
         except ValueError:
             return False
     return True

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from ..conf import merge, parse_overrides, to_json
 from .poses import write_poses
+from .cli import parse_args
 
 logger = logging.getLogger("casp_hloc")
 
@@ -69,7 +70,7 @@ def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: di
 
 def run_cli(parser, main, confs: dict, argv=None) -> Path:
     """Parse, merge ``--conf`` with trailing overrides, run ``main`` and print the count."""
-    args = vars(parser.parse_args(argv))
+    args = vars(parse_args(parser, argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     out = main(conf=conf, **args)
     s = json.loads(side_files(out)[0].read_text())

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import io
+
 logger = logging.getLogger("casp_hloc")
 
 MAGIC = b"CSPR"
@@ -87,8 +89,12 @@ class RawStore:
         self.dir = Path(directory)
         self.fingerprint = fingerprint
         meta_path = self.dir / META
-        if meta_path.exists():
-            meta = json.loads(meta_path.read_text())
+        meta = io.read_json(meta_path, "raw store meta")
+        if meta is None and self.parts():
+            # parts without a readable meta.json cannot be attributed to a conf: recompute them
+            logger.warning("Discarding raw matches of unknown conf in %s", self.dir)
+            self.clear()
+        if meta is not None:
             if meta.get("fingerprint") != fingerprint:
                 if not overwrite:
                     raise ValueError(
@@ -98,11 +104,9 @@ class RawStore:
                 logger.warning("Discarding raw matches of another conf in %s", self.dir)
                 self.clear()
         self.dir.mkdir(parents=True, exist_ok=True)
-        if not meta_path.exists():
-            tmp = self.dir / f"{META}.{os.getpid()}.tmp"
-            tmp.write_text(json.dumps({"fingerprint": fingerprint, **(info or {})},
-                                      sort_keys=True, default=str))
-            os.replace(tmp, meta_path)
+        if io.read_json(meta_path, "raw store meta") is None:
+            io.write_json(meta_path, {"fingerprint": fingerprint, **(info or {})},
+                          sort_keys=True, default=str)
         self._writer = None
 
     def parts(self) -> list[Path]:

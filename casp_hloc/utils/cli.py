@@ -1,0 +1,93 @@
+"""Command-line plumbing shared by every ``python -m casp_hloc.<module>`` entry point.
+
+* :func:`parse_args`: ``key.sub=value`` overrides (a positional ``overrides`` argument) may stand
+  anywhere on the command line, before, between or after the flags; ``--verbose`` is accepted by
+  every command.
+* :func:`run`: an error ends the command with one line ``error: <message>`` on stderr and exit
+  status 1 (the traceback too with ``--verbose``); SIGTERM ends it like Ctrl-C, so that ``finally``
+  blocks run (locks are released, worker processes are stopped).
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import signal
+import sys
+import traceback
+from typing import Any, Callable, Sequence
+
+VERBOSE = "--verbose"
+
+
+_OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*=")
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None
+               ) -> argparse.Namespace:
+    """``parser.parse_args`` where ``key.sub=value`` overrides may stand anywhere (when the parser
+    has a positional ``overrides``), also right after a flag taking several values, and where
+    ``--verbose`` is accepted (kept in the namespace only when the parser defines it itself)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    actions = parser._option_string_actions  # noqa: SLF001 - argparse has no public accessor
+    if VERBOSE not in actions:
+        argv = [a for a in argv if a != VERBOSE]
+    has_overrides = any(a.dest == "overrides" and not a.option_strings for a in parser._actions)
+    if not has_overrides:
+        return parser.parse_args(argv)
+    rest, overrides = [], []
+    takes_value = False
+    for token in argv:
+        if takes_value:  # the value of a single-value flag, whatever it looks like
+            rest.append(token)
+            takes_value = False
+        elif token.startswith("-"):
+            rest.append(token)
+            action = actions.get(token)
+            takes_value = action is not None and action.nargs in (None, 1)
+        elif _OVERRIDE.match(token):
+            overrides.append(token)
+        else:
+            rest.append(token)
+    args = parser.parse_args(rest)
+    args.overrides = overrides + list(args.overrides or [])
+    return args
+
+
+def _message(err: BaseException) -> str:
+    if isinstance(err, KeyError) and len(err.args) == 1:
+        text = str(err.args[0])
+    else:
+        text = str(err)
+    text = text.strip() or type(err).__name__
+    return text
+
+
+class _Terminated(KeyboardInterrupt):
+    pass
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+def run(cli: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) -> Any:
+    """Run ``cli(argv)`` as a program: one clear error line instead of a traceback."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verbose = VERBOSE in argv
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        return cli(argv)
+    except _Terminated:
+        print("error: terminated (SIGTERM)", file=sys.stderr)
+        sys.exit(128 + signal.SIGTERM)
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except Exception as err:  # noqa: BLE001 - the point of this function
+        if verbose:
+            traceback.print_exc()
+        print(f"error: {_message(err)}", file=sys.stderr)
+        sys.exit(1)
