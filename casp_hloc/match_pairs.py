@@ -685,11 +685,12 @@ def _merge_outputs(index, records_order, swapped, todo, sizes, fixed, grown, fea
     except (OSError, RuntimeError) as err:
         tmp_f.unlink(missing_ok=True)
         tmp_m.unlink(missing_ok=True)
-        detail = str(err).split("\n")[0]
-        raise OSError(f"Writing {current[0]} failed: {detail} ({io.human_bytes(io.free_bytes(matches.parent))} "
-                      f"free in {matches.parent}, about {io.human_bytes(need)} needed). The outputs "
-                      f"are unchanged; the raw matches in {raw_dir} are kept: fix the cause and "
-                      "rerun.") from err
+        code = getattr(err, "errno", None)
+        detail = os.strerror(code) if code else str(err).split("\n")[0].split(" (")[0]
+        raise OSError(f"Writing {current[0]} failed: {detail} "
+                      f"({io.human_bytes(io.free_bytes(matches.parent))} free in {matches.parent}, "
+                      f"about {io.human_bytes(need)} needed). The outputs are unchanged; the raw "
+                      f"matches in {raw_dir} are kept: fix the cause and rerun.") from err
     finally:
         reader.close()
     io.write_json(journal, [[str(tmp_f), str(features)], [str(tmp_m), str(matches)]])

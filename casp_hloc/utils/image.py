@@ -13,13 +13,49 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"Image does not exist: {path}")
+    data = np.fromfile(str(path), np.uint8)
+    if data[:3].tobytes() == _JPEG_SOI and not jpeg_is_complete(data.tobytes()):
+        raise ValueError(f"Cannot read image (truncated JPEG: the end-of-image marker is "
+                         f"missing): {path}")
     mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
-    image = cv2.imread(str(path), mode | cv2.IMREAD_IGNORE_ORIENTATION)
+    image = cv2.imdecode(data, mode | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if image is None:
         raise ValueError(f"Cannot read image (corrupt or unsupported format): {path}")
     if not grayscale:
         image = image[:, :, ::-1].copy()  # BGR -> RGB
     return image
+
+
+_JPEG_SOI = b"\xff\xd8\xff"
+
+
+def jpeg_is_complete(data: bytes) -> bool:
+    """Whether a JPEG stream holds its end-of-image marker after the main image's first scan.
+
+    libjpeg decodes a truncated file without an error (the missing part comes out grey). The
+    marker segments before the first start-of-scan (SOS) carry their lengths and are skipped
+    (EXIF thumbnails inside APP1 end with their own EOI, which must not count); inside
+    entropy-coded data a 0xFF byte is always followed by 0x00 or a restart marker, so an EOI
+    (FF D9) found after the SOS can only be a real marker.
+    """
+    pos, n = 2, len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            return False  # not a marker where one must be: corrupt
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0xD9:
+            return False  # EOI before any scan: no image data
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
+            pos += 2
+            continue
+        length = (data[pos + 2] << 8) | data[pos + 3]
+        if marker == 0xDA:  # SOS: the scan data follows its header
+            return data.find(b"\xff\xd9", pos + 2 + length) >= 0
+        pos += 2 + length
+    return False
 
 
 def to_gray_float(image: np.ndarray) -> np.ndarray:

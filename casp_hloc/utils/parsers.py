@@ -7,11 +7,12 @@ parameters are passed through in COLMAP's own order and convention).
 from __future__ import annotations
 
 import logging
-import os
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
+
+from . import io
 
 logger = logging.getLogger("casp_hloc")
 
@@ -23,7 +24,8 @@ def _read_lines(path) -> list[str]:
     if path.is_dir():
         raise IsADirectoryError(f"Expected a text file, got a directory: {path}")
     try:
-        return path.read_text(encoding="utf-8").splitlines()
+        # utf-8-sig: a byte-order mark at the start (some editors write one) is not a name
+        return path.read_text(encoding="utf-8-sig").splitlines()
     except UnicodeDecodeError as err:
         raise ValueError(f"{path} is not a UTF-8 text file: {err}") from err
 
@@ -144,10 +146,8 @@ def parse_image_lists(pattern, with_intrinsics: bool = True):
 
 
 def write_pairs(path: Path, pairs) -> Path:
-    """Write a pairs file (``name0 name1`` per line) atomically (tmp file + ``os.replace``)."""
+    """Write a pairs file (``name0 name1`` per line) atomically and durably (:mod:`.io`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    os.replace(tmp, path)
+    io.write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
     return path
