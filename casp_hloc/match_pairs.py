@@ -15,6 +15,10 @@ the matches file (``<matches>.raw/``) and fsync'ed per batch, so a rerun skips f
 (3) merge the raw matches into per-image keypoints (:mod:`casp_hloc.merge_keypoints`) into
 temporary files that replace the outputs with ``os.replace`` only when complete.
 
+One run owns an output set (features + matches file) from its first read of existing outputs to
+its final rename: ``<output>.lock`` files (``flock``) refuse a second run at once. Existing
+outputs are extended: images with keypoints keep them and gain appended ones (see ``main``).
+
 Refined view: CasP refines only its second input. Pairs are fed in the pairs file's order, except
 that an image with fixed keypoints (``features_ref`` or already in the output features file) is
 always fed first, so that its observations lie on its lattice (where its keypoints were merged)
@@ -65,7 +69,11 @@ default_conf: dict[str, Any] = {
     "model": _MATCHER_CONF,       # CasPMatcher conf (model, resize_max, threshold, ...)
     "merge": dict(mk.default_conf),  # cell_size (lattice nodes), max_error (network px), ...
     "max_kps": None,              # keypoints per image in mapping mode (None = no cap)
-    # runtime only (never change results, not part of the fingerprint):
+    # runtime only (not part of the fingerprint):
+    # batch_size changes results at float-rounding level only (keypoints by ~1e-5 px, rarely a
+    # borderline match): the network's batched kernels (e.g. batched matmuls over non-contiguous
+    # operands on CPU, cuBLAS/cuDNN on GPU) reduce in a batch-dependent order. Runs with the same
+    # batch_size (and thread count) are bit-identical, resumed ones included.
     "batch_size": 4,              # pairs per forward (pairs are grouped by network sizes)
     "num_workers": 2,             # DataLoader workers decoding/resizing images
     "keep_raw": False,            # keep <matches>.raw/ after a successful merge (re-merge cheaply)

@@ -424,15 +424,18 @@ def test_every_cli_uses_the_shared_error_handling():
         assert ".parse_args(" not in path.read_text(), f"{path}: parses without utils.cli"
 
 
-def test_overrides_anywhere_on_the_command_line():
-    parser = match_pairs.build_parser()
-    args = cli.parse_args(parser, ["model.threshold=0.3", "--images", "im", "--features_ref",
-                                   "a.h5", "b.h5", "batch_size=2", "--pairs", "p.txt",
-                                   "merge.cell_size=2", "--verbose"])
-    assert args.overrides == ["model.threshold=0.3", "batch_size=2", "merge.cell_size=2"]
-    assert args.features_ref == [Path("a.h5"), Path("b.h5")]
-    assert args.image_dir == Path("im") and args.pairs == Path("p.txt")
-    assert not hasattr(args, "verbose")
+def test_overrides_anywhere_on_the_command_line(monkeypatch):
+    seen = {}
+    monkeypatch.setattr(match_pairs, "main", lambda conf, **kw: seen.update(conf=conf, **kw))
+    match_pairs.cli(["model.threshold=0.3", "--images", "im", "--features_ref", "a.h5", "b.h5",
+                     "batch_size=2", "--pairs", "p.txt", "merge.cell_size=2"])
+    assert seen["conf"]["model"]["threshold"] == 0.3 and seen["conf"]["batch_size"] == 2
+    assert seen["conf"]["merge"]["cell_size"] == 2
+    assert seen["features_ref"] == [Path("a.h5"), Path("b.h5")]
+    assert seen["image_dir"] == Path("im") and seen["pairs"] == Path("p.txt")
+    args = cli.parse_args(match_pairs.build_parser(), ["--images", "i", "--pairs", "p",
+                                                       "x=1", "--verbose"])
+    assert args.overrides == ["x=1"] and not hasattr(args, "verbose")
 
 
 def test_exit_status_of_a_failing_cli(capsys, tmp_path):
