@@ -199,3 +199,24 @@ def test_image_order_does_not_change_results_and_empty_pairs():
     assert (m == -1).all() and len(m) == len(a[0][pairs[1][0]])
     with pytest.raises(ValueError, match="method"):
         run_merge(raw, pairs, scales, method="nope")
+
+
+def test_extend_keeps_existing_keypoints_and_appends_new_ones():
+    s = np.array([1.0, 1.0])
+    base_a = np.array([[10.5, 10.5], [20.5, 20.5]], np.float32)
+    base_scores = np.array([3.0, 2.0], np.float32)
+    # pair (a, b): one observation on a's keypoint 1 (within max_error), one far from both
+    xy_a = np.array([[20.6, 20.4], [40.5, 40.5]], np.float32)
+    xy_b = np.array([[5.2, 5.1], [60.3, 30.7]], np.float32)
+    raw = [(xy_a, xy_b, np.array([0.5, 0.4], np.float32))]
+    kps, scores, matches, _ = run_merge(raw, [("a", "b", False)], {"a": s, "b": s},
+                                        extend={"a": (base_a, base_scores)})
+    assert np.array_equal(kps["a"][:2].view(np.uint32), base_a.view(np.uint32))
+    np.testing.assert_array_equal(scores["a"][:2], base_scores)
+    assert len(kps["a"]) == 3 and tuple(kps["a"][2]) == (40.5, 40.5)  # appended, not snapped
+    m, _ = matches[("a", "b")]
+    assert len(m) == 3 and m[1] >= 0 and m[2] >= 0 and m[0] == -1
+    # a cap keeps every existing keypoint and limits the appended ones
+    kps, _, matches, _ = run_merge(raw, [("a", "b", False)], {"a": s, "b": s}, max_kps=2,
+                                   extend={"a": (base_a, None)})
+    assert len(kps["a"]) == 2 and (matches[("a", "b")][0] >= 0).sum() == 1
