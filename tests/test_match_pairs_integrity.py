@@ -95,12 +95,22 @@ def test_kill9_during_extension_then_resume_is_identical(extended, tmp_path):
     proc.wait()
     assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert (out / f1_saved.name).read_bytes() == f1_saved.read_bytes()  # untouched so far
-    f2, m2k = match_pairs.main(small_conf(), pairs, root / "images", out, weights="random")
+    # resume and an uninterrupted reference run in processes like the killed one (raw matches are
+    # bit-identical at equal thread counts)
+    proc = _run_cli(args)
+    log, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, log[-2000:]
+    assert "pairs done before" in log and "(0 pairs done before)" not in log
     ref_dir = tmp_path / "ref"
     ref_dir.mkdir()
     shutil.copy(f1_saved, ref_dir / f1_saved.name)
     shutil.copy(m1_saved, ref_dir / m1_saved.name)
-    f3, m3 = match_pairs.main(small_conf(), pairs, root / "images", ref_dir, weights="random")
+    ref_args = [a if a != str(out) else str(ref_dir) for a in args]
+    proc = _run_cli(ref_args)
+    log, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, log[-2000:]
+    f2, m2k = out / f1_saved.name, out / "matches-casp_sfm_p2.h5"
+    f3, m3 = ref_dir / f1_saved.name, ref_dir / "matches-casp_sfm_p2.h5"
     assert f2.read_bytes() == f3.read_bytes() and m2k.read_bytes() == m3.read_bytes()
     old = get_keypoints(f1_saved, "a.jpg")
     assert np.array_equal(get_keypoints(f2, "a.jpg")[:len(old)], old)
