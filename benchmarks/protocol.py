@@ -94,18 +94,20 @@ def summary_rows(result: dict) -> list[tuple[str, ...]]:
         if part not in result["parts"]:
             continue
         for method, s in result["parts"][part]["methods"].items():
+            prec = f"{s['precision@5']:.3f} / {s['correct@5']:.0f}" if "precision@5" in s else "-"
             rows.append((result["label"], part, method, *(f"{s[k]:.1f}" for k in keys),
-                         f"{s['matches']:.0f}", f"{s['time']:.2f}"))
+                         f"{s['matches']:.0f}", prec, f"{s['time']:.2f}"))
     return rows
 
 
 def table(results: list[dict]) -> str:
-    head = ("label", "data", "method", "AUC a", "AUC b", "AUC c", "matches", "s/pair")
+    head = ("label", "data", "method", "AUC a", "AUC b", "AUC c", "matches", "precision <5 px / correct", "s/pair")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
         lines += ["| " + " | ".join(row) + " |" for row in summary_rows(r)]
     lines.append("")
-    lines.append("AUC a/b/c: @3/5/10 px for cmp and evd, @5/10/20 deg for scannet.")
+    lines.append("AUC a/b/c: @3/5/10 px for cmp and evd, @5/10/20 deg for scannet. Precision: mean share of "
+                 "matches within 5 px of the ground-truth warp (original pixels), correct: median count per pair.")
     for r in results:
         for c in r.get("checks", []):
             lines.append(f"{r['label']}: [{'pass' if c['pass'] else 'FAIL'}] {c['criterion']}: {c['value']}")

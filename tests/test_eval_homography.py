@@ -84,3 +84,16 @@ def test_homography_eval_shared_sift(shared_dir):
     res = homography.main(shared_dir / "data" / "homography_cmp_homogr", weights="random",
                           threshold=0.0, resize_max=320, max_pairs=2)
     assert res["n_pairs"] == 2 and "sift" in res["methods"]
+
+
+def test_match_precision_counts_matches_near_the_ground_truth_warp():
+    H = np.array([[1.2, 0.1, 5.0], [-0.05, 0.9, -3.0], [1e-4, 0.0, 1.0]])
+    kp0 = np.array([[10.0, 20.0], [100.0, 50.0], [30.0, 80.0], [60.0, 60.0]])
+    q = np.concatenate([kp0, np.ones((4, 1))], 1) @ H.T
+    kp1 = q[:, :2] / q[:, 2:]
+    kp1[1] += [3.0, 3.0]   # 4.2 px off: correct at 5 px
+    kp1[3] += [0.0, 9.0]   # wrong
+    prec, correct = homography.match_precision(kp0, kp1, H, thresh=5.0)
+    assert correct == 3 and prec == pytest.approx(0.75)
+    assert homography.match_precision(kp0, kp1, H, thresh=4.0)[1] == 2
+    assert homography.match_precision(np.zeros((0, 2)), np.zeros((0, 2)), H) == (0.0, 0)

@@ -61,6 +61,18 @@ def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, w: int, h: int) -> 
     return float(d.mean()) if np.isfinite(d).all() else float("inf")
 
 
+def match_precision(kp0: np.ndarray, kp1: np.ndarray, H_gt: np.ndarray, thresh: float = 5.0) -> tuple[float, int]:
+    """Share and count of matches whose image-1 point lies within ``thresh`` px of the ground-truth
+    warp of its image-0 point (original pixels): a RANSAC-free measure of the matcher itself."""
+    if len(kp0) == 0:
+        return 0.0, 0
+    p = np.concatenate([kp0.astype(np.float64), np.ones((len(kp0), 1))], 1) @ H_gt.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.linalg.norm(p[:, :2] / p[:, 2:] - kp1.astype(np.float64), axis=1)
+    ok = np.isfinite(d) & (d < thresh)
+    return float(ok.mean()), int(ok.sum())
+
+
 def estimate(kp0: np.ndarray, kp1: np.ndarray, thresh: float) -> tuple[np.ndarray | None, int]:
     if len(kp0) < 4:
         return None, 0
@@ -88,7 +100,9 @@ def main(data: Path, weights: str | None = None, resize_max: int = 640, json_pat
             out, dt = timed_match(m, im0, im1)
             H, n_in = estimate(out["keypoints0"], out["keypoints1"], ransac_thresh)
             err = corner_error(H, p["H"], im0.shape[1], im0.shape[0])
-            rec[m.name] = {"error": err, "matches": int(len(out["keypoints0"])), "inliers": n_in, "time": dt}
+            prec, correct = match_precision(out["keypoints0"], out["keypoints1"], p["H"])
+            rec[m.name] = {"error": err, "matches": int(len(out["keypoints0"])), "inliers": n_in, "time": dt,
+                           "precision@5": prec, "correct@5": correct}
         per_pair.append(rec)
         logger.debug("%s %s", p["name"], rec)
     summary = {}
@@ -97,7 +111,11 @@ def main(data: Path, weights: str | None = None, resize_max: int = 640, json_pat
         finite = [e for e in errs if np.isfinite(e)]
         summary[m.name] = {**method_summary(per_pair, m, THRESHOLDS),
                            "mean_error_finite": float(np.mean(finite)) if finite else None,
-                           "failures": len(errs) - len(finite)}
+                           "failures": len(errs) - len(finite),
+                           "precision@5": float(np.mean([r[m.name]["precision@5"] for r in per_pair]))
+                           if per_pair else 0.0,
+                           "correct@5": float(np.median([r[m.name]["correct@5"] for r in per_pair]))
+                           if per_pair else 0.0}
     result = {"data": str(data), "n_pairs": len(per_pair), "resize_max": resize_max, "weights": weights,
               "ransac_thresh": ransac_thresh, "methods": summary, "pairs": per_pair}
     if json_path is not None:
@@ -110,6 +128,7 @@ def table(result: dict) -> str:
         ("auc@3", "AUC@3", "{:.1f}"), ("auc@5", "AUC@5", "{:.1f}"),
         ("auc@10", "AUC@10", "{:.1f}"), ("mean_error_finite", "mean err (px, finite)", "{:.2f}"),
         ("failures", "fail", "{}"), ("matches", "matches", "{:.0f}"), ("inliers", "inliers", "{:.0f}"),
+        ("precision@5", "precision <5 px", "{:.3f}"), ("correct@5", "correct (median)", "{:.0f}"),
         ("time", "s/pair", "{:.3f}")])
 
 
