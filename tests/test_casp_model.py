@@ -226,3 +226,59 @@ def test_degenerate_window_homography_falls_back_to_a_translation():
     torch.testing.assert_close(q[:2] / q[2], torch.tensor([0.3, 0.1]))      # corner (0,0) -> its target
     H.sum().backward()
     assert torch.isfinite(disp.grad).all()
+
+
+def _randomize_batchnorm(model: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial BatchNorm statistics and affine parameters (the default init is the identity,
+    which would make a RepVGG fusion test blind to the BN folding)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(0.1 * torch.randn(n, generator=g))
+                m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+                m.weight.copy_(0.5 + torch.rand(n, generator=g))
+                m.bias.copy_(0.1 * torch.randn(n, generator=g))
+
+
+def test_fused_repvgg_equals_unfused():
+    """fuse_repvgg() folds the branches: encoder maps agree to float rounding, the coarse
+    decisions are the same, the state_dict keeps the training form, .to() follows the fused
+    convs, and loading a state_dict returns to the three-branch form."""
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    _randomize_batchnorm(model)
+    keys = list(model.state_dict())
+    img0 = torch.from_numpy(textured_image(256, 320, seed=11)).float()[None, None] / 255
+    img1 = torch.from_numpy(textured_image(256, 320, seed=12)).float()[None, None] / 255
+    data = {"image0": img0, "image1": img1}
+    with torch.no_grad():
+        ref = model(data)
+        assert model.fuse_repvgg() is model
+        fused = model(data)
+    assert list(model.state_dict()) == keys
+    for k in ("feat_2x0", "feat_4x0", "feat_8x0", "feat_8x1"):
+        scale = ref[k].abs().max()
+        assert (fused[k] - ref[k]).abs().max() <= 1e-4 * scale, k
+    assert ref["coarse_indices"].shape[1] > 20
+    assert torch.equal(fused["coarse_indices"], ref["coarse_indices"])
+    blocks = [m for m in model.modules() if type(m).__name__ == "RepVGGBlock"]
+    assert all(b.fused is not None for b in blocks)
+    model.double()
+    assert blocks[0].fused.weight.dtype == torch.float64
+    model.float()
+    model.load_state_dict(model.state_dict())
+    assert all(b.fused is None for b in blocks)
+    with torch.no_grad():
+        again = model(data)
+    assert torch.equal(again["feat_8x0"], ref["feat_8x0"])
+
+
+def test_matcher_fuse_repvgg_option():
+    exact = CasPMatcher("random", resize_max=256, threshold=0.0)
+    fused = CasPMatcher("random", resize_max=256, threshold=0.0, fuse_repvgg=True)
+    a, b = textured_image(192, 256, seed=13), textured_image(192, 256, seed=14)
+    r0, r1 = exact.match(a, b), fused.match(a, b)
+    assert len(r1["scores"]) > 0
+    assert abs(len(r1["scores"]) - len(r0["scores"])) <= 0.05 * len(r0["scores"]) + 2

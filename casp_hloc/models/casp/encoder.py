@@ -25,7 +25,12 @@ class ConvBN(nn.Sequential):
 
 
 class RepVGGBlock(nn.Module):
-    """``ReLU(BN(conv3x3 x) + BN(conv1x1 x) [+ BN(x)])``; identity branch iff cin == cout, stride 1."""
+    """``ReLU(BN(conv3x3 x) + BN(conv1x1 x) [+ BN(x)])``; identity branch iff cin == cout, stride 1.
+
+    :meth:`fuse` folds the branches into one 3x3 conv used in eval mode. The fused conv is not a
+    registered submodule (the state_dict keeps the training form that checkpoints use); it follows
+    ``.to()`` / ``.half()`` through :meth:`_apply`, and loading a state_dict drops it.
+    """
 
     def __init__(self, cin: int, cout: int, stride: int = 1):
         super().__init__()
@@ -35,19 +40,26 @@ class RepVGGBlock(nn.Module):
         self.fused: nn.Conv2d | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.fused is not None:
-            return F.relu(self.fused(x))
-        identity = 0 if self.rbr_identity is None else self.rbr_identity(x)
-        return F.relu(self.rbr_dense(x) + self.rbr_1x1(x) + identity)
+        if self.fused is not None and not self.training:
+            return F.relu(self.fused(x), inplace=True)
+        # accumulated in place: same additions in the same order as d + o + i, fewer live maps
+        y = self.rbr_dense(x)
+        y += self.rbr_1x1(x)
+        if self.rbr_identity is not None:
+            y += self.rbr_identity(x)
+        return F.relu(y, inplace=True)
 
     @torch.no_grad()
     def fuse(self) -> None:
-        """Fold the three branches into one 3x3 conv (faster; NOT bit-exact, off by default)."""
+        """Fold the three branches into one 3x3 conv (faster; NOT bit-exact, off by default).
+        The folding is computed in float64 and rounded once to the weights' dtype."""
         def fold(kernel, bn):
-            std = (bn.running_var + bn.eps).sqrt()
-            return kernel * (bn.weight / std).reshape(-1, 1, 1, 1), bn.bias - bn.running_mean * bn.weight / std
+            scale = bn.weight.double() / (bn.running_var.double() + bn.eps).sqrt()
+            return (kernel.double() * scale.reshape(-1, 1, 1, 1),
+                    bn.bias.double() - bn.running_mean.double() * scale)
 
-        k3, b3 = fold(self.rbr_dense.conv.weight, self.rbr_dense.bn)
+        dense = self.rbr_dense.conv
+        k3, b3 = fold(dense.weight, self.rbr_dense.bn)
         k1, b1 = fold(self.rbr_1x1.conv.weight, self.rbr_1x1.bn)
         kernel, bias = k3 + F.pad(k1, [1, 1, 1, 1]), b3 + b1
         if self.rbr_identity is not None:
@@ -56,14 +68,25 @@ class RepVGGBlock(nn.Module):
             eye[torch.arange(cin), torch.arange(cin), 1, 1] = 1.0
             ki, bi = fold(eye, self.rbr_identity)
             kernel, bias = kernel + ki, bias + bi
-        conv = self.rbr_dense.conv
-        self.fused = nn.Conv2d(conv.in_channels, conv.out_channels, 3, conv.stride, 1, bias=True)
-        self.fused.weight.copy_(kernel)
-        self.fused.bias.copy_(bias)
-        self.fused.to(conv.weight.device)
-        # keep the fused conv out of the state_dict: checkpoints stay in training form
-        self._modules.pop("fused")
-        object.__setattr__(self, "fused", self.fused)
+        conv = nn.Conv2d(dense.in_channels, dense.out_channels, 3, dense.stride, 1, bias=True,
+                         device=dense.weight.device, dtype=dense.weight.dtype)
+        conv.weight.copy_(kernel)
+        conv.bias.copy_(bias)
+        conv.requires_grad_(False)
+        object.__setattr__(self, "fused", conv)  # plain attribute: not in the state_dict
+
+    def unfuse(self) -> None:
+        object.__setattr__(self, "fused", None)
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        if self.fused is not None:
+            self.fused._apply(fn, recurse)
+        return self
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self.unfuse()  # new weights: the fused conv would be stale
+        super()._load_from_state_dict(*args, **kwargs)
 
 
 def _stage(cin: int, cout: int, num_blocks: int, stride: int) -> nn.Sequential:
