@@ -282,3 +282,54 @@ def test_matcher_fuse_repvgg_option():
     r0, r1 = exact.match(a, b), fused.match(a, b)
     assert len(r1["scores"]) > 0
     assert abs(len(r1["scores"]) - len(r0["scores"])) <= 0.05 * len(r0["scores"]) + 2
+
+
+def test_chunked_stages_equal_one_call(monkeypatch):
+    """The memory-bounding chunks (full-resolution stages image by image, RSCA keys / values a
+    few cells at a time) give exactly the outputs of one batched call."""
+    from casp_hloc.models.casp.coarse_matching import RegionSelectiveBlock
+
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    _randomize_batchnorm(model)
+    imgs = [torch.from_numpy(textured_image(160, 224, seed=s)).float()[None, None] / 255
+            for s in (21, 22, 23, 24)]
+    data = {"image0": torch.cat(imgs[:2]), "image1": torch.cat(imgs[2:])}
+    with torch.inference_mode():
+        model.chunk_pixels = None
+        one = model(data)
+        model.chunk_pixels = 1
+        monkeypatch.setattr(RegionSelectiveBlock, "gathered_elements", 3000)
+        chunked = model(data)
+    assert one["coarse_indices"].shape[1] > 10
+    for k in ("feat_2x1", "feat_8x0", "rsca_8x0", "rsca_8x1", "coarse_heatmap0_to_1",
+              "coarse_indices", "fine_window0", "fine_window1", "points0", "points1"):
+        assert torch.equal(one[k], chunked[k]), k
+
+
+def test_reverse_probabilities_equal_dense_lookup():
+    """The cell-level reverse lookup equals the dense definition: for token i and candidate j,
+    the probability that j gives to i, or 0 when i is not among j's candidates."""
+    from casp_hloc.models.casp.coarse_matching import (cells_to_raster, prior_candidates,
+                                                       reverse_probabilities)
+
+    g = torch.Generator().manual_seed(0)
+    (h0, w0), (h1, w1), k = (6, 8), (4, 10), 3
+    l0, l1 = h0 * w0 // 4, h1 * w1 // 4
+    p01 = torch.stack([torch.randperm(l1, generator=g)[:k] for _ in range(l0)])[None]
+    p10 = torch.stack([torch.randperm(l0, generator=g)[:k] for _ in range(l1)])[None]
+    q1c = torch.rand(1, l1, 4, 4 * k, generator=g)
+    rev = cells_to_raster(reverse_probabilities(q1c, p01, p10), h0, w0)[0]   # (L8_0, 4k)
+    cand01 = cells_to_raster(prior_candidates(p01, w1 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                             h0, w0)[0]
+    cand10 = cells_to_raster(prior_candidates(p10, w0 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                             h1, w1)[0]
+    q1 = cells_to_raster(q1c, h1, w1)[0]
+    expected = torch.zeros_like(rev)
+    for i in range(h0 * w0):
+        for a, j in enumerate(cand01[i].tolist()):
+            hits = (cand10[j] == i).nonzero().flatten().tolist()
+            if hits:
+                expected[i, a] = q1[j, hits[0]]
+    assert (expected > 0).sum() > 10 and (expected == 0).sum() > 10
+    assert torch.equal(rev, expected)

@@ -91,6 +91,9 @@ class CasP(nn.Module):
         self.fine_cls_matching = FineMatching(**conf["fine_cls_matching"])
         self.fine_reg_matching = FineHomo(**conf["fine_reg_matching"])
         self.max_side = 8 * self.positional_encoding.encoding.shape[0]
+        # full-resolution stages run on at most this many pixels' worth of images per call
+        # (bounds peak memory; results are the same as one batched call); None = no limit
+        self.chunk_pixels: int | None = 1 << 20
 
     # ------------------------------------------------------------------ loading / options
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -139,12 +142,36 @@ class CasP(nn.Module):
         if image0.shape[0] != image1.shape[0]:
             raise ValueError("image0 and image1 must have the same batch size")
 
+    def images_per_call(self, height: int, width: int) -> int | None:
+        """How many images of this size the full-resolution stages (low-level encoder, fine
+        fusion) process per call: as many as fit ``chunk_pixels`` (at least one); None = all."""
+        if self.chunk_pixels is None:
+            return None
+        return max(1, int(self.chunk_pixels) // (height * width))
+
     def encode(self, image0: torch.Tensor, image1: torch.Tensor):
+        """Low-level maps of both images: [(x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)]. Equal sizes
+        run as one batch of 2N images, in calls of :meth:`images_per_call` images."""
         if image0.shape == image1.shape:
-            feats = self.low_level_encoder(torch.cat([image0, image1]))
+            feats = self._encode_chunked(torch.cat([image0, image1]))
             return [f.chunk(2) for f in feats]
-        f0, f1 = self.low_level_encoder(image0), self.low_level_encoder(image1)
+        f0, f1 = self._encode_chunked(image0), self._encode_chunked(image1)
         return list(zip(f0, f1))
+
+    def _encode_chunked(self, images: torch.Tensor) -> list[torch.Tensor]:
+        n = images.shape[0]
+        step = self.images_per_call(*images.shape[2:]) or n
+        if step >= n:
+            return self.low_level_encoder(images)
+        outs: list[torch.Tensor] = []
+        for start in range(0, n, step):
+            part = self.low_level_encoder(images[start:start + step])
+            if not outs:
+                outs = [p.new_empty((n,) + p.shape[1:]) for p in part]
+            for o, p in zip(outs, part):
+                o[start:start + step] = p
+            del part
+        return outs
 
     def forward(self, data: dict[str, torch.Tensor]) -> dict[str, Any]:
         """Match a batch of image pairs.
@@ -218,7 +245,8 @@ class CasP(nn.Module):
             out.update(self._empty_fine(x8_0))
         else:
             w0, w1 = self.fine_preprocess([x2_0, x4_0, coarse["rsca_8x0"]],
-                                          [x2_1, x4_1, coarse["rsca_8x1"]], indices)
+                                          [x2_1, x4_1, coarse["rsca_8x1"]], indices,
+                                          self.images_per_call(*image0.shape[2:]))
             out.update(fine_window0=w0, fine_window1=w1)
             out.update(self.fine_cls_matching(w0, w1))
             out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],

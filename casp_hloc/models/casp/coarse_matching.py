@@ -2,7 +2,10 @@
 and one-to-one matching at 1/8 with the partial softmax.
 
 The partial-softmax lookup is sparse here (exactly equal products to the official dense
-L8 x L8 scatter, without its O(L8^2) memory).
+L8 x L8 scatter, without its O(L8^2) memory): the reverse probability of a candidate is found
+at the cell level (is this cell among the priors of its prior cell, and at which rank). RSCA
+keys and values are projected once per cell and then gathered (the official code gathers the
+cells and projects every gathered copy: the same rows, k times over).
 """
 from __future__ import annotations
 
@@ -52,7 +55,10 @@ def prior_candidates(priors: torch.Tensor, w16_other: int) -> torch.Tensor:
 
 
 class RegionSelectiveBlock(nn.Module):
-    """Each 1/8 cell (4 tokens) attends to the 4k tokens of its prior cells; conv FFN on the map."""
+    """Each 1/8 cell (4 tokens) attends to the 4k tokens of its prior cells; conv FFN on the map.
+    The gathered keys / values are built for ``gathered_elements`` values at a time."""
+
+    gathered_elements = 1 << 22
 
     def __init__(self, dim: int, num_heads: int):
         super().__init__()
@@ -66,11 +72,23 @@ class RegionSelectiveBlock(nn.Module):
                                  nn.Conv2d(2 * dim, dim, 3, 1, 1, bias=False))
         self.norm2 = nn.LayerNorm(dim)
 
-    def forward(self, x: torch.Tensor, source: torch.Tensor, h: int, w: int) -> torch.Tensor:
-        """x (n, L16, 4, C) cells, source (n, L16, 4k, C) gathered prior cells -> (n, L16, 4, C)."""
-        msg = attention(self.q_proj(x), self.k_proj(source), self.v_proj(source), self.num_heads)
+    def forward(self, x: torch.Tensor, other: torch.Tensor, priors: torch.Tensor, h: int,
+                w: int) -> torch.Tensor:
+        """x (n, L16, 4, C) cells attend to the cells of ``other`` (n, L16', 4, C) named by
+        ``priors`` (n, L16, k) -> (n, L16, 4, C)."""
+        kc, vc, q = self.k_proj(other), self.v_proj(other), self.q_proj(x)
+        n, l, _, c = q.shape
+        step = max(1, self.gathered_elements // (4 * priors.shape[-1] * c))
+        parts = []
+        for s in range(0, l, step):  # cells are independent: bounded memory, same results
+            p = priors[:, s:s + step]
+            parts.append(attention(q[:, s:s + step], gather_cells(kc, p), gather_cells(vc, p),
+                                   self.num_heads))
+        msg = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+        del parts, kc, vc, q
         m = self.norm1(self.out_proj(msg))
         t = unpatchify(torch.cat([x, m], dim=-1), h, w)
+        del m
         t = patchify(self.mlp(t))
         return x + self.norm2(t)
 
@@ -145,21 +163,23 @@ class CoarseMatching(nn.Module):
             fused0, fused1 = rsca.fuse(x8_0, x16_0), rsca.fuse(x8_1, x16_1)
         cells0, cells1 = patchify(fused0), patchify(fused1)
         for block in rsca.layers:
-            cells0 = block(cells0, gather_cells(cells1, p01), h0, w0)
-            g0 = gather_cells(cells0, p10)
-            cells1 = block(cells1, g0, h1, w1)
-        g1 = gather_cells(cells1, p01)
+            cells0 = block(cells0, cells1, p01, h0, w0)
+            cells1 = block(cells1, cells0, p10, h1, w1)
+        g1, g0 = gather_cells(cells1, p01), gather_cells(cells0, p10)
 
-        # partial softmax over the 4k candidates of each cell
-        logits0 = cells_to_raster(cells0 @ g1.transpose(-1, -2) / c / self.temperature, h0, w0)
-        logits1 = cells_to_raster(cells1 @ g0.transpose(-1, -2) / c / self.temperature, h1, w1)
-        q0, q1 = logits0.softmax(-1), logits1.softmax(-1)     # (n, L8_0, 4k), (n, L8_1, 4k)
+        # partial softmax over the 4k candidates of each cell (cell layout (n, L16, 4, 4k))
+        logits0 = cells0 @ g1.transpose(-1, -2) / c / self.temperature
+        logits1 = cells1 @ g0.transpose(-1, -2) / c / self.temperature
+        del g0, g1
+        q0, q1 = logits0.softmax(-1), logits1.softmax(-1)
+        heat01 = cells_to_raster(q0 * reverse_probabilities(q1, p01, p10), h0, w0)
+        heat10 = cells_to_raster(q1 * reverse_probabilities(q0, p10, p01), h1, w1)
+        del q0, q1
+        logits0, logits1 = cells_to_raster(logits0, h0, w0), cells_to_raster(logits1, h1, w1)
         cand01 = cells_to_raster(prior_candidates(p01, w1 // 2)[:, :, None].expand(-1, -1, 4, -1),
                                  h0, w0)                      # (n, L8_0, 4k) image1 tokens
         cand10 = cells_to_raster(prior_candidates(p10, w0 // 2)[:, :, None].expand(-1, -1, 4, -1),
                                  h1, w1)                      # (n, L8_1, 4k) image0 tokens
-        heat01 = q0 * lookup_reverse(q1, cand10, cand01)
-        heat10 = q1 * lookup_reverse(q0, cand01, cand10)
 
         out = {
             "sim16": sim16, "prior_topk0_to_1": p01, "prior_topk1_to_0": p10,
@@ -201,17 +221,29 @@ def border_mask(h: int, w: int, r: int, device) -> torch.Tensor:
     return mask.flatten()
 
 
-def lookup_reverse(q_other: torch.Tensor, cand_other: torch.Tensor,
-                   cand: torch.Tensor) -> torch.Tensor:
-    """For token i with candidate j = cand[i, a], the probability q_other[j, b] with
-    cand_other[j, b] == i, or 0 if i is not a candidate of j. Shapes (n, L, K) / (n, L', K)."""
-    n, l, k = cand.shape
-    flat = cand.reshape(n, l * k, 1).expand(-1, -1, k)
-    rev_cand = torch.gather(cand_other, 1, flat).reshape(n, l, k, k)   # candidates of j
-    rev_q = torch.gather(q_other, 1, flat).reshape(n, l, k, k)
-    own = torch.arange(l, device=cand.device).reshape(1, l, 1, 1)
-    hit = rev_cand == own
-    return (rev_q * hit).sum(-1)   # at most one hit: exact
+def reverse_probabilities(q_other: torch.Tensor, priors: torch.Tensor,
+                          priors_other: torch.Tensor) -> torch.Tensor:
+    """Probabilities of the reverse direction for every candidate, in cell layout.
+
+    q_other (n, L16', 4, 4k): the other image's partial softmax (cell, member, candidate
+    (rank, member)); priors (n, L16, k) this image's prior cells in the other image;
+    priors_other (n, L16', k) the other image's prior cells here. For token (cell c, member m0)
+    and candidate (rank r, member m), i.e. member m of cell c' = priors[c, r], the result is
+    q_other[c', m, 4 r' + m0] where priors_other[c', r'] == c, or 0 if c is not a prior of c'
+    (-> (n, L16, 4, 4k)). Top-k priors are distinct, so at most one r' matches: the value is
+    selected, never summed, and equals the official dense L8 x L8 lookup exactly.
+    """
+    n, l, k = priors.shape
+    back = torch.gather(priors_other, 1, priors.reshape(n, l * k, 1).expand(-1, -1, k))
+    hit = back.reshape(n, l, k, k) == torch.arange(l, device=priors.device).reshape(1, l, 1, 1)
+    found = hit.any(-1)                                            # (n, l, k)
+    rank = hit.to(torch.uint8).argmax(-1)                          # (n, l, k) r'
+    member = torch.arange(4, device=priors.device)
+    m0, m = member.reshape(1, 1, 4, 1, 1), member.reshape(1, 1, 1, 1, 4)
+    idx = (priors[:, :, None, :, None] * 4 + m) * (4 * k) + rank[:, :, None, :, None] * 4 + m0
+    vals = torch.gather(q_other.reshape(n, -1), 1, idx.reshape(n, -1)).reshape(n, l, 4, k, 4)
+    vals = torch.where(found[:, :, None, :, None], vals, vals.new_zeros(()))
+    return vals.reshape(n, l, 4, 4 * k)
 
 
 def inject_ground_truth(priors: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:

@@ -121,7 +121,9 @@ def cosine_sigmoid(points: torch.Tensor, anchors: torch.Tensor, alpha: torch.Ten
                    beta: torch.Tensor) -> torch.Tensor:
     """sigmoid(alpha * cos(points_i, anchors_j) + beta): (B, L, d), (B, A, d) -> (B, L, A)."""
     cos = F.normalize(points, dim=-1) @ F.normalize(anchors, dim=-1).transpose(-1, -2)
-    return torch.sigmoid(alpha * cos + beta)
+    if torch.is_grad_enabled() and (cos.requires_grad or alpha.requires_grad):
+        return torch.sigmoid(alpha * cos + beta)
+    return cos.mul_(alpha).add_(beta).sigmoid_()  # the same ops in place: one (B, L, A) buffer
 
 
 class SelfContextCluster(nn.Module):

@@ -33,31 +33,60 @@ class FinePreprocess(nn.Module):
             return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=True)
 
         y = self.projs[2](x8)
-        y = self.fusions[1](self.projs[1](x4) + up(y))
-        return self.fusions[0](self.projs[0](x2) + up(y))
+        y = self._block(self.fusions[1], self.projs[1](x4).add_(up(y)))
+        return self._block(self.fusions[0], self.projs[0](x2).add_(up(y)))
+
+    @staticmethod
+    def _block(block: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        """conv -> BN -> LeakyReLU (in place) -> conv: the modules of :func:`conv_block`."""
+        x = block[1](block[0](x))
+        return block[3](F.leaky_relu(x, block[2].negative_slope, inplace=True))
 
     def crop(self, fmap: torch.Tensor, batch: torch.Tensor, tokens: torch.Tensor) -> torch.Tensor:
         """Windows of the (n,C,H/2,W/2) map around 1/8 tokens -> (M, C, 5, 5). Equal to the
-        official unfold(5, stride 4, padding 2) selection, gathered directly."""
+        official unfold(5, stride 4, padding 2) selection, gathered directly; positions outside
+        the map are zero (the unfold's padding) without building a padded copy of the map."""
         w8 = fmap.shape[3] // (self.stride)
         k, p, s = self.window_size, self.padding, self.stride
-        padded = F.pad(fmap, [p, p, p, p])
         r, c = tokens // w8, tokens % w8
-        off = torch.arange(k, device=fmap.device)
-        rows = (s * r)[:, None] + off                           # (M, 5)
+        off = torch.arange(k, device=fmap.device) - p
+        rows = (s * r)[:, None] + off                           # (M, 5) map rows
         cols = (s * c)[:, None] + off
-        win = padded[batch[:, None, None], :, rows[:, :, None], cols[:, None, :]]  # (M,5,5,C)
+        inside = (((rows >= 0) & (rows < fmap.shape[2]))[:, :, None]
+                  & ((cols >= 0) & (cols < fmap.shape[3]))[:, None, :])   # (M, 5, 5)
+        win = fmap[batch[:, None, None], :, rows.clamp(0, fmap.shape[2] - 1)[:, :, None],
+                   cols.clamp(0, fmap.shape[3] - 1)[:, None, :]]           # (M, 5, 5, C)
+        win = torch.where(inside[..., None], win, win.new_zeros(()))
         return win.permute(0, 3, 1, 2)
 
     def forward(self, feats0: list[torch.Tensor], feats1: list[torch.Tensor],
-                indices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """feats = [x2, x4, x8_rsca] NCHW, indices (3,M) -> windows (M,C2,5,5) for both images."""
-        if feats0[0].shape == feats1[0].shape:
-            f0, f1 = self.fuse(*[torch.cat([a, b]) for a, b in zip(feats0, feats1)]).chunk(2)
-        else:
-            f0, f1 = self.fuse(*feats0), self.fuse(*feats1)
+                indices: torch.Tensor, images_per_call: int | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """feats = [x2, x4, x8_rsca] NCHW, indices (3,M) -> windows (M,C2,5,5) for both images.
+
+        The 1/2 maps are fused ``images_per_call`` images at a time (None = a whole side at once)
+        and cropped right away, so that only that many full-resolution fused maps exist at once
+        (per-image convolutions equal the batched ones)."""
         b, i, j = indices
-        return self.crop(f0, b, i), self.crop(f1, b, j)
+        return (self._fuse_and_crop(feats0, b, i, images_per_call),
+                self._fuse_and_crop(feats1, b, j, images_per_call))
+
+    def _fuse_and_crop(self, feats: list[torch.Tensor], batch: torch.Tensor, tokens: torch.Tensor,
+                       images_per_call: int | None) -> torch.Tensor:
+        n = feats[0].shape[0]
+        step = n if images_per_call is None else max(1, images_per_call)
+        if step >= n:
+            return self.crop(self.fuse(*feats), batch, tokens)
+        wins = None
+        for start in range(0, n, step):
+            sel = (batch >= start) & (batch < start + step)
+            fmap = self.fuse(*[f[start:start + step] for f in feats])
+            part = self.crop(fmap, batch[sel] - start, tokens[sel])
+            del fmap
+            if wins is None:
+                wins = part.new_empty((len(batch),) + part.shape[1:])
+            wins[sel] = part
+        return wins
 
 
 def full_precision(ref: torch.Tensor):
