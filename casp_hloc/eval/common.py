@@ -155,3 +155,27 @@ def eval_parser(prog: str, description: str, ransac_thresh: float, ransac_help: 
     p.add_argument("--no_sift", dest="sift", action="store_false")
     p.add_argument("--device", default=None)
     return p
+
+
+def match_agreement(reference: dict, other: dict, tolerances=(0.5, 1.0)) -> dict:
+    """How well ``other`` reproduces the ``reference`` matches (e.g. a fast mode against the
+    exact one). Both dicts hold ``keypoints0`` / ``keypoints1`` (N, 2) in the same pixels.
+
+    Returns ``within_<t>``: the fraction of reference matches that have a match in ``other``
+    with all four coordinates within ``t`` px (max norm), for each tolerance; ``same``: the
+    fraction with exactly equal keypoints; ``n_reference``, ``n_other``.
+    """
+    from scipy.spatial import cKDTree
+
+    ref = np.concatenate([reference["keypoints0"], reference["keypoints1"]], 1).astype(np.float64)
+    oth = np.concatenate([other["keypoints0"], other["keypoints1"]], 1).astype(np.float64)
+    out = {"n_reference": len(ref), "n_other": len(oth)}
+    if len(ref) == 0 or len(oth) == 0:
+        out.update({f"within_{t:g}": float(len(ref) == 0) for t in tolerances}, same=float(len(ref) == 0))
+        return out
+    dist, _ = cKDTree(oth).query(ref, k=1, p=np.inf)
+    for t in tolerances:
+        out[f"within_{t:g}"] = float((dist <= t).mean())
+    out["same"] = float((dist == 0).mean())
+    return out
+

@@ -37,8 +37,10 @@ class CasPMatcher:
         "border_removal": 2,      # 1/8 tokens this close to the border cannot match
         "batch_size": 4,          # pairs per forward when network sizes agree
         "mixed_precision": "fp16",  # on CUDA: fp16 | bf16 | None (CPU always fp32)
-        "fuse_repvgg": False,     # fold RepVGG branches (faster, not bit-exact)
-        "sdpa": False,            # fused attention kernels (faster, not bit-exact)
+        "fast": False,            # CasP.fast(): fused RepVGG + SDPA + bf16 autocast on CPUs
+                                  # with native bf16 (faster, not bit-exact)
+        "fuse_repvgg": False,     # fold RepVGG branches only (not bit-exact)
+        "sdpa": False,            # fused attention kernels only (not bit-exact)
         "official_scaling": False,  # map points back with p * s (official) instead of hloc's rule
         "seed": 0,                # only for weights="random"
     }
@@ -71,6 +73,8 @@ class CasPMatcher:
             self.weights_id = f"{path.name}:{sha256sum(path)[:16]}"
         self.model_name = name
         self.model = model.eval().to(self.device)
+        if self.conf["fast"]:
+            self.model.fast()
         if self.conf["fuse_repvgg"]:
             self.model.fuse_repvgg()
         if self.conf["sdpa"]:
@@ -84,6 +88,8 @@ class CasPMatcher:
     def fingerprint(self) -> str:
         """Identifies the weights and every setting that changes results."""
         blob = self.weights_id + to_json({k: v for k, v in self.conf.items() if k != "batch_size"})
+        if self.model.precision != "fp32":  # the fast mode's precision depends on the CPU
+            blob += self.model.precision
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------ preprocessing

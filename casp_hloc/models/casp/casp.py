@@ -8,13 +8,16 @@ sigmoid before clustering, 1/16 similarity divided by C8, partial softmax with t
 border removal, homography regressed at the identity flow, only image 1 refined to sub-pixel.
 
 Deviations from the official code (results identical): sparse partial-softmax lookup instead of the
-dense L8 x L8 scatter, direct 5x5 window gathering instead of a full unfold, no FineHomo zero
-padding, the rescaled positional table cached per size, zero matches return empty tensors (the
-official code crashes), no mask / padding path. Optional, not bit-exact: fused RepVGG branches
-(``fuse_repvgg()``), SDPA attention (``use_sdpa(True)``).
+dense L8 x L8 scatter, RSCA keys / values projected per cell before gathering, direct 5x5 window
+gathering instead of a full unfold, no FineHomo zero padding, the rescaled positional table cached
+per size, full-resolution stages run image by image above ``chunk_pixels``, zero matches return
+empty tensors (the official code crashes), no mask / padding path. Optional, not bit-exact:
+``fast()`` (fused RepVGG branches, SDPA attention, bf16 autocast on CPUs with native bf16),
+or each alone (``fuse_repvgg()``, ``use_sdpa(True)``).
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import Any
 
@@ -72,6 +75,10 @@ def casp_config(name: str = "casp_lite", **overrides: Any) -> dict[str, Any]:
     return merge(conf, overrides)
 
 
+# stages that fast() runs under bf16 autocast (measured: >= 97 % of the matches within 1 px)
+BF16_STAGES = ("coarse_matching", "fine_preprocess", "fine_reg_matching")
+
+
 class CasP(nn.Module):
     """The CasP matcher. ``CasP(config)`` takes an official-style config dict (see ``CONFIGS``)."""
 
@@ -94,6 +101,9 @@ class CasP(nn.Module):
         # full-resolution stages run on at most this many pixels' worth of images per call
         # (bounds peak memory; results are the same as one batched call); None = no limit
         self.chunk_pixels: int | None = 1 << 20
+        self.autocast_dtype: torch.dtype | None = None   # fast mode on CPU (see fast())
+        self.autocast_stages: tuple[str, ...] = ()
+        self.channels_last = False
 
     # ------------------------------------------------------------------ loading / options
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -118,6 +128,64 @@ class CasP(nn.Module):
             if isinstance(m, AggregatedAttentionBlock):
                 m.use_sdpa = enabled
         return self
+
+    def fast(self, enabled: bool = True, *, bf16: bool | None = None, sdpa: bool = True,
+             fuse: bool = True, channels_last: bool = False, compile: bool = False,
+             bf16_stages: tuple[str, ...] = BF16_STAGES) -> "CasP":
+        """Inference speed-ups that change the results slightly (not bit-exact); returns self.
+
+        fuse: fold the RepVGG branches into one conv each. sdpa: fused attention kernels in the
+        1/16 attention blocks. bf16: bfloat16 autocast of the ``bf16_stages`` (child module
+        names) for CPU inputs; None = when the CPU has AMX-BF16 / AVX512-BF16
+        (:func:`casp_hloc.utils.cpu.has_fast_bf16`). The default stages are those whose bf16
+        rounding keeps the matches (RSCA, fine fusion, homography CNN); the 1/16 top-k, the 1/8
+        partial softmax and the pixel-level / homography geometry stay in float32 inside them.
+        bf16 in the encoders or the 1/16 interaction moves a third of the matches (their
+        argmax decisions flip). channels_last: NHWC memory format for the convolutions.
+        compile: ``torch.compile`` the encoders and the 1/16 interaction (the first call per
+        input size compiles). ``fast(False)`` restores the exact mode (a compiled module stays
+        compiled).
+        """
+        if not enabled:
+            for m in self.modules():
+                if isinstance(m, RepVGGBlock):
+                    m.unfuse()
+            self.use_sdpa(False)
+            self.autocast_dtype, self.autocast_stages = None, ()
+            self.coarse_matching.decisions_full_precision = False
+            if self.channels_last:
+                self.to(memory_format=torch.contiguous_format)
+            self.channels_last = False
+            return self
+        from ...utils.cpu import has_fast_bf16
+
+        if fuse:
+            self.fuse_repvgg()
+        self.use_sdpa(sdpa)
+        use_bf16 = has_fast_bf16() if bf16 is None else bool(bf16)
+        unknown = set(bf16_stages) - {n for n, _ in self.named_children()}
+        if unknown:
+            raise ValueError(f"Unknown bf16 stages {sorted(unknown)}")
+        self.autocast_dtype = torch.bfloat16 if use_bf16 else None
+        self.autocast_stages = tuple(bf16_stages) if use_bf16 else ()
+        self.coarse_matching.decisions_full_precision = use_bf16
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
+            self.channels_last = True
+        if compile:
+            for m in (self.low_level_encoder, self.high_level_encoder, self.coarse_module):
+                m.compile(dynamic=True)
+        return self
+
+    @property
+    def precision(self) -> str:
+        """'fp32' (the model's dtype) or the CPU autocast dtype of the fast mode."""
+        return "bf16-autocast" if self.autocast_dtype is not None else "fp32"
+
+    def _autocast(self, stage: str, ref: torch.Tensor):
+        if stage not in self.autocast_stages or ref.device.type != "cpu":
+            return contextlib.nullcontext()
+        return torch.autocast("cpu", dtype=self.autocast_dtype)
 
     @property
     def threshold(self) -> float:
@@ -153,9 +221,11 @@ class CasP(nn.Module):
         """Low-level maps of both images: [(x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)]. Equal sizes
         run as one batch of 2N images, in calls of :meth:`images_per_call` images."""
         if image0.shape == image1.shape:
-            feats = self._encode_chunked(torch.cat([image0, image1]))
+            with self._autocast("low_level_encoder", image0):
+                feats = self._encode_chunked(torch.cat([image0, image1]))
             return [f.chunk(2) for f in feats]
-        f0, f1 = self._encode_chunked(image0), self._encode_chunked(image1)
+        with self._autocast("low_level_encoder", image0):
+            f0, f1 = self._encode_chunked(image0), self._encode_chunked(image1)
         return list(zip(f0, f1))
 
     def _encode_chunked(self, images: torch.Tensor) -> list[torch.Tensor]:
@@ -199,6 +269,9 @@ class CasP(nn.Module):
         """
         image0, image1 = data["image0"], data["image1"]
         self.check_inputs(image0, image1)
+        if self.channels_last:
+            image0 = image0.contiguous(memory_format=torch.channels_last)
+            image1 = image1.contiguous(memory_format=torch.channels_last)
         out: dict[str, Any] = {}
         (x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1) = self.encode(image0, image1)
         out.update(feat_2x0=x2_0, feat_2x1=x2_1, feat_4x0=x4_0, feat_4x1=x4_1,
@@ -209,20 +282,23 @@ class CasP(nn.Module):
         high = []
         for x8, pe in ((x8_0, pe0), (x8_1, pe1)):
             c8, h8, w8 = x8.shape[1:]
-            high.append(self.high_level_encoder(x8 + pe.permute(2, 0, 1)[:c8, :h8, :w8]))
+            with self._autocast("high_level_encoder", x8):
+                high.append(self.high_level_encoder(x8 + pe.permute(2, 0, 1)[:c8, :h8, :w8]))
         (s16_0, s32_0), (s16_1, s32_1) = high
         out.update(selfcoc_16x0=s16_0.permute(0, 3, 1, 2), selfcoc_32x0=s32_0.permute(0, 3, 1, 2),
                    selfcoc_16x1=s16_1.permute(0, 3, 1, 2), selfcoc_32x1=s32_1.permute(0, 3, 1, 2))
         rope0 = pe0[: s32_0.shape[1], : s32_0.shape[2]]
         rope1 = pe1[: s32_1.shape[1], : s32_1.shape[2]]
-        i16_0, i16_1 = self.coarse_module(high[0], high[1], rope0, rope1)
+        with self._autocast("coarse_module", x8_0):
+            i16_0, i16_1 = self.coarse_module(high[0], high[1], rope0, rope1)
         out.update(interaction_16x0=i16_0, interaction_16x1=i16_1)
 
         training = self.training
-        coarse = self.coarse_matching(
-            x8_0, x8_1, i16_0, i16_1,
-            data.get("spv_prior0to1") if training else None,
-            data.get("spv_prior1to0") if training else None)
+        with self._autocast("coarse_matching", x8_0):
+            coarse = self.coarse_matching(
+                x8_0, x8_1, i16_0, i16_1,
+                data.get("spv_prior0to1") if training else None,
+                data.get("spv_prior1to0") if training else None)
         out.update(coarse)
         w8_0, w8_1 = x8_0.shape[3], x8_1.shape[3]
         if training:
@@ -244,13 +320,16 @@ class CasP(nn.Module):
         if m == 0:
             out.update(self._empty_fine(x8_0))
         else:
-            w0, w1 = self.fine_preprocess([x2_0, x4_0, coarse["rsca_8x0"]],
-                                          [x2_1, x4_1, coarse["rsca_8x1"]], indices,
-                                          self.images_per_call(*image0.shape[2:]))
+            with self._autocast("fine_preprocess", x8_0):
+                w0, w1 = self.fine_preprocess([x2_0, x4_0, coarse["rsca_8x0"]],
+                                              [x2_1, x4_1, coarse["rsca_8x1"]], indices,
+                                              self.images_per_call(*image0.shape[2:]))
             out.update(fine_window0=w0, fine_window1=w1)
-            out.update(self.fine_cls_matching(w0, w1))
-            out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
-                                              out["fine_cls_biases1"]))
+            with self._autocast("fine_cls_matching", x8_0):
+                out.update(self.fine_cls_matching(w0, w1))
+            with self._autocast("fine_reg_matching", x8_0):
+                out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
+                                                  out["fine_cls_biases1"]))
         bias0, bias1 = out["fine_cls_biases0"].to(pdt), out["fine_cls_biases1"].to(pdt)
         out["points0_pixel"] = pts0 + bias0
         out["points1_pixel"] = pts1 + bias1

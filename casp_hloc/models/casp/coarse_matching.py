@@ -9,10 +9,13 @@ cells and projects every gathered copy: the same rows, k times over).
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .fine_matching import full_precision
 from .interaction import attention
 
 
@@ -125,6 +128,9 @@ class CoarseMatching(nn.Module):
         self.region_selective_module = RegionSelectiveTransformer(dim_list, num_heads, num_layers)
         offsets = torch.tensor([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=torch.long)
         self.register_buffer("grid", offsets, persistent=False)  # (dy, dx) cell members
+        # under autocast: take the 1/16 top-k and the 1/8 partial softmax in full precision
+        # (low-precision products reorder near-tied priors and candidates)
+        self.decisions_full_precision = False
 
     def priors(self, f0: torch.Tensor, f1: torch.Tensor, c: int, spv0=None, spv1=None):
         """f0 (n,D,h,w), f1 (n,D,h',w') -> sim16 (n,L0,L1), priors0->1 (n,L0,k), priors1->0."""
@@ -153,8 +159,9 @@ class CoarseMatching(nn.Module):
         """
         c = x8_0.shape[1]
         (h0, w0), (h1, w1) = x8_0.shape[2:], x8_1.shape[2:]
-        sim16, (p01, v01), (p10, v10) = self.priors(x16_0, x16_1, c, spv_prior0to1,
-                                                    spv_prior1to0)
+        with self._decision_precision(x8_0):
+            sim16, (p01, v01), (p10, v10) = self.priors(
+                *self._full(x16_0, x16_1), c, spv_prior0to1, spv_prior1to0)
 
         rsca = self.region_selective_module
         if x8_0.shape == x8_1.shape and x16_0.shape == x16_1.shape:
@@ -168,13 +175,15 @@ class CoarseMatching(nn.Module):
         g1, g0 = gather_cells(cells1, p01), gather_cells(cells0, p10)
 
         # partial softmax over the 4k candidates of each cell (cell layout (n, L16, 4, 4k))
-        logits0 = cells0 @ g1.transpose(-1, -2) / c / self.temperature
-        logits1 = cells1 @ g0.transpose(-1, -2) / c / self.temperature
-        del g0, g1
-        q0, q1 = logits0.softmax(-1), logits1.softmax(-1)
-        heat01 = cells_to_raster(q0 * reverse_probabilities(q1, p01, p10), h0, w0)
-        heat10 = cells_to_raster(q1 * reverse_probabilities(q0, p10, p01), h1, w1)
-        del q0, q1
+        with self._decision_precision(x8_0):
+            cf0, cf1, g0, g1 = self._full(cells0, cells1, g0, g1)
+            logits0 = cf0 @ g1.transpose(-1, -2) / c / self.temperature
+            logits1 = cf1 @ g0.transpose(-1, -2) / c / self.temperature
+            del g0, g1, cf0, cf1
+            q0, q1 = logits0.softmax(-1), logits1.softmax(-1)
+            heat01 = cells_to_raster(q0 * reverse_probabilities(q1, p01, p10), h0, w0)
+            heat10 = cells_to_raster(q1 * reverse_probabilities(q0, p10, p01), h1, w1)
+            del q0, q1
         logits0, logits1 = cells_to_raster(logits0, h0, w0), cells_to_raster(logits1, h1, w1)
         cand01 = cells_to_raster(prior_candidates(p01, w1 // 2)[:, :, None].expand(-1, -1, 4, -1),
                                  h0, w0)                      # (n, L8_0, 4k) image1 tokens
@@ -194,6 +203,15 @@ class CoarseMatching(nn.Module):
             indices, scores = self.extract_matches(heat01, heat10, cand01, cand10, (h0, w0), (h1, w1))
         out.update(coarse_indices=indices, scores=scores)
         return out
+
+    def _decision_precision(self, ref: torch.Tensor):
+        return full_precision(ref) if self.decisions_full_precision else contextlib.nullcontext()
+
+    def _full(self, *tensors: torch.Tensor) -> list[torch.Tensor]:
+        """The tensors in (at least) float32 when decisions are kept in full precision."""
+        if not self.decisions_full_precision:
+            return list(tensors)
+        return [t.to(torch.promote_types(t.dtype, torch.float32)) for t in tensors]
 
     def extract_matches(self, heat01, heat10, cand01, cand10, size0, size1):
         """Mutual nearest neighbours above threshold, away from the border -> (3, M), (M,)."""
