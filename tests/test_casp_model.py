@@ -333,3 +333,65 @@ def test_reverse_probabilities_equal_dense_lookup():
                 expected[i, a] = q1[j, hits[0]]
     assert (expected > 0).sum() > 10 and (expected == 0).sum() > 10
     assert torch.equal(rev, expected)
+
+
+@pytest.fixture(scope="module")
+def warped_pair():
+    """A textured image and a mild homography of it (the shipped weights match it densely)."""
+    import cv2
+
+    a = textured_image(480, 640, seed=3)
+    H = np.array([[0.95, 0.05, 12], [-0.04, 0.97, 8], [2e-5, 1e-5, 1]])
+    return a, cv2.warpPerspective(a, H, (640, 480))
+
+
+@pytest.fixture(scope="module")
+def exact_shipped():
+    return CasPMatcher(resize_max=320)
+
+
+def test_fast_mode_agrees_with_exact(warped_pair, exact_shipped):
+    """fast=True (bf16 stages forced on, so the check runs on any CPU) keeps >= 97 % of the
+    exact matches within 1 px (measured 98.8 % here, 98.0 % on a sacre_coeur pair at 1152 and
+    98.6 % at 640); the float32 fast mode (fused RepVGG + SDPA) keeps >= 99 %."""
+    from casp_hloc.eval.common import match_agreement
+
+    ref = exact_shipped.match(*warped_pair)
+    assert len(ref["scores"]) > 300
+    fast = CasPMatcher(resize_max=320)
+    assert fast.model.fast(bf16=True) is fast.model
+    assert fast.model.precision == "bf16-autocast"
+    agree = match_agreement(ref, fast.match(*warped_pair))
+    assert agree["within_1"] >= 0.97, agree
+    assert agree["same"] < 1.0  # the fast mode really ran another computation
+    fp32 = CasPMatcher(resize_max=320)
+    fp32.model.fast(bf16=False)
+    assert fp32.model.precision == "fp32"
+    assert match_agreement(ref, fp32.match(*warped_pair))["within_1"] >= 0.99
+
+
+def test_fast_option_and_back_to_exact(warped_pair, exact_shipped):
+    from casp_hloc.utils.cpu import has_fast_bf16
+
+    m = CasPMatcher(resize_max=320, fast=True)
+    assert m.model.precision == ("bf16-autocast" if has_fast_bf16() else "fp32")
+    assert m.fingerprint != exact_shipped.fingerprint
+    out = m.match(*warped_pair)
+    assert out["keypoints1"].dtype == np.float32 and len(out["scores"]) > 300
+    m.model.fast(False)
+    ref = exact_shipped.match(*warped_pair)
+    back = m.match(*warped_pair)
+    for k in ("keypoints0", "keypoints1", "scores"):
+        np.testing.assert_array_equal(back[k], ref[k])
+    with pytest.raises(ValueError, match="Unknown bf16 stages"):
+        m.model.fast(bf16=True, bf16_stages=("no_such_stage",))
+
+
+def test_fast_mode_channels_last_option(warped_pair, exact_shipped):
+    from casp_hloc.eval.common import match_agreement
+
+    m = CasPMatcher(resize_max=320)
+    m.model.fast(bf16=False, channels_last=True)
+    assert m.model.low_level_encoder.conv.weight.is_contiguous(memory_format=torch.channels_last)
+    agree = match_agreement(exact_shipped.match(*warped_pair), m.match(*warped_pair))
+    assert agree["within_1"] >= 0.99, agree
