@@ -3,6 +3,7 @@
     python benchmarks/bench_match_pairs.py precision            # ours vs hloc-style quantisation
     python benchmarks/bench_match_pairs.py merge --pairs 100000 --matches 2000  # time + peak RSS
     python benchmarks/bench_match_pairs.py e2e --max_pairs 10   # pairs/s, lite, long side 640
+        [--threads N] [--num_workers W] [--fast]
     python benchmarks/bench_match_pairs.py dist --max_pairs 8   # 1 vs 2 CPU processes (torchrun)
 
 e2e/dist use ../shared/datasets/sacre_coeur/mapping (exhaustive pairs) unless --images is given.
@@ -198,13 +199,16 @@ def bench_e2e(args, world_sizes=(1,)):
             base = ["--images", str(images), "--pairs", str(pairs), "--export_dir", str(out),
                     "--conf", "casp_lite640", *_weights_args(args),
                     f"num_workers={args.num_workers}", f"batch_size={args.batch_size}"]
+            if args.fast:
+                base.append("model.fast=True")
+            threads = max(1, (args.threads or os.cpu_count()) // world)
+            base.append(f"num_threads={threads}")
+            env = {"OMP_NUM_THREADS": str(threads)}
             if world == 1:
                 cmd = [sys.executable, "-m", "casp_hloc.match_pairs", *base]
-                env = {"OMP_NUM_THREADS": str(args.threads)} if args.threads else None
             else:
                 cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                        f"--nproc_per_node={world}", "-m", "casp_hloc.match_pairs", *base]
-                env = {"OMP_NUM_THREADS": str(max(1, (args.threads or os.cpu_count()) // world))}
             wall, log = _run(cmd, env)
             matched, loop_s = _matched_rate(log)
             from hloc_reader import check_hloc_files  # reads exactly as hloc's readers do
@@ -214,12 +218,66 @@ def bench_e2e(args, world_sizes=(1,)):
             matches = next(p for p in out.glob("*.h5") if p != feats)
             total = check_hloc_files(feats, matches, parse_pairs(pairs))
             rows.append((world, n, wall, n / wall, matched / loop_s if loop_s else float("nan"),
-                         total / n))
-    print(f"\nmatch_pairs end to end ({machine()}), lite 640, {n} exhaustive pairs of {images}")
-    print(f"{'procs':>5} | {'pairs':>5} | {'wall':>7} | {'pairs/s (wall)':>14} | "
-          f"{'pairs/s (matching loop)':>23} | matches/pair (hloc reader)")
+                         total / n, threads))
+        fwd = _forward_rate(images, pairs, args, max(1, args.threads or os.cpu_count()))
+    print(f"\nmatch_pairs end to end ({machine()}), lite 640, {n} exhaustive pairs of {images}, "
+          f"num_workers={args.num_workers}, batch_size={args.batch_size}, fast={args.fast}")
+    print(f"forward only (same process kind, {fwd['threads']} threads, first pairs, median of "
+          f"{fwd['runs']}): {fwd['pairs_per_s']:.3f} pairs/s")
+    print(f"{'procs':>5} | {'threads':>7} | {'pairs':>5} | {'wall':>7} | {'pairs/s (wall)':>14} | "
+          f"{'pairs/s (matching loop)':>23} | {'loop / forward':>14} | matches/pair (hloc reader)")
     for r in rows:
-        print(f"{r[0]:5d} | {r[1]:5d} | {r[2]:6.1f}s | {r[3]:14.3f} | {r[4]:23.3f} | {r[5]:.0f}")
+        print(f"{r[0]:5d} | {r[6]:7d} | {r[1]:5d} | {r[2]:6.1f}s | {r[3]:14.3f} | {r[4]:23.3f} | "
+              f"{r[4] / fwd['pairs_per_s']:14.2f} | {r[5]:.0f}")
+
+
+def _forward_child(images: str, pairs: str, weights: list, threads: int, fast: bool,
+                   batch_size: int, runs: int) -> dict:
+    """Median time of ``match_prepared`` on the first pairs (decoding excluded): the rate the
+    end-to-end loop is compared with."""
+    import statistics
+
+    import torch
+
+    from casp_hloc.conf import parse_overrides
+    from casp_hloc.match_pairs import confs
+    from casp_hloc.matchers import CasPMatcher
+    from casp_hloc.utils.image import read_image
+    from casp_hloc.utils.parsers import parse_pairs
+
+    torch.set_num_threads(threads)
+    conf = dict(confs["casp_lite640"]["model"])
+    w = None
+    for item in weights:
+        if item.startswith("model."):
+            conf.update(parse_overrides([item[len("model."):]]))
+        elif item != "--weights":
+            w = item
+    conf["fast"] = fast
+    m = CasPMatcher(w, device="cpu", **conf)
+    todo = parse_pairs(Path(pairs))[:batch_size]
+    batch = [(*m.prepare(read_image(Path(images) / a, grayscale=True)),
+              *m.prepare(read_image(Path(images) / b, grayscale=True))) for a, b in todo]
+    m.match_prepared(batch)
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        m.match_prepared(batch)
+        times.append(time.perf_counter() - t)
+    return {"pairs_per_s": len(batch) / statistics.median(times), "threads": threads, "runs": runs}
+
+
+def _forward_rate(images: Path, pairs: Path, args, threads: int) -> dict:
+    code = ("import sys, json; sys.path.insert(0, %r); sys.path.insert(0, %r); "
+            "from bench_match_pairs import _forward_child; "
+            "print('RESULT', json.dumps(_forward_child(%r, %r, %r, %d, %r, %d, %d)))"
+            % (str(REPO), str(Path(__file__).parent), str(images), str(pairs), _weights_args(args),
+               threads, bool(args.fast), args.batch_size, 3))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    if proc.returncode != 0:
+        raise SystemExit(proc.stderr[-3000:])
+    return json.loads(proc.stdout.split("RESULT", 1)[1])
 
 
 def main(argv=None):
@@ -235,6 +293,7 @@ def main(argv=None):
     parser.add_argument("--num_workers", type=int, default=1)
     parser.add_argument("--batch_size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (total)")
+    parser.add_argument("--fast", action="store_true", help="e2e/dist: model.fast=True")
     parser.add_argument("--reverse", action="store_true", help="dist: run 2 processes first")
     parser.add_argument("--tmp", default=None, help="scratch folder")
     args = parser.parse_args(argv)

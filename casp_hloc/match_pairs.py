@@ -42,7 +42,7 @@ from . import __version__
 from . import merge_keypoints as mk
 from .conf import fingerprint, merge, parse_overrides
 from .matchers import CasPMatcher
-from .utils import h5
+from .utils import cpu, h5
 from .utils.image import network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
@@ -58,10 +58,12 @@ default_conf: dict[str, Any] = {
     "max_kps": None,              # keypoints per image in mapping mode (None = no cap)
     # runtime only (never change results, not part of the fingerprint):
     "batch_size": 4,              # pairs per forward (pairs are grouped by network sizes)
-    "num_workers": 2,             # DataLoader workers decoding/resizing images
+    "num_workers": 2,             # DataLoader workers decoding/resizing images (1 thread each)
+    "num_threads": None,          # torch threads of the matching process (None = torch's
+                                  # default, i.e. OMP_NUM_THREADS or the core count)
     "keep_raw": False,            # keep <matches>.raw/ after a successful merge (re-merge cheaply)
 }
-_RUNTIME_KEYS = ("batch_size", "num_workers", "keep_raw")
+_RUNTIME_KEYS = ("batch_size", "num_workers", "num_threads", "keep_raw")
 
 
 def _preset(output: str, model: dict, merge_conf: dict, max_kps: int | None, **extra) -> dict:
@@ -133,9 +135,8 @@ def _identity(x):
     return x
 
 
-def _worker_init(_):
-    import cv2
-    cv2.setNumThreads(1)
+def _worker_init(worker_id):
+    cpu.worker_init(worker_id)
 
 
 class _SizeDataset(torch.utils.data.Dataset):
@@ -361,6 +362,7 @@ def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref
     names = sorted({n for p in todo for n in p})
     sizes = _check_images(names, image_dir, dist, int(conf["num_workers"])) if todo else {}
 
+    cpu.configure_main_threads(conf["num_threads"])
     matcher = _build_matcher(weights, dist.device(), conf["model"])
     results_conf = {k: v for k, v in conf.items() if k not in _RUNTIME_KEYS}
     conf_fp = fingerprint({"matcher": matcher.fingerprint, "merge": conf["merge"],

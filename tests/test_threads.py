@@ -1,0 +1,69 @@
+"""Thread policy of match_pairs: the matching process uses the configured torch threads, the
+DataLoader workers (decoding / resizing) one thread each, so they do not oversubscribe."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import pytest
+import torch
+
+from casp_hloc import match_pairs
+from casp_hloc.utils import cpu
+from test_match_pairs import small_conf, write_images
+
+
+class _ThreadCounts(torch.utils.data.Dataset):
+    def __len__(self):
+        return 2
+
+    def __getitem__(self, i):
+        return torch.get_num_threads(), cv2.getNumThreads()
+
+
+def test_workers_use_one_thread_each():
+    torch.set_num_threads(2)
+    got = list(match_pairs._loader(_ThreadCounts(), 1))
+    assert got == [(1, 1), (1, 1)]
+    assert torch.get_num_threads() == 2  # the main process is untouched by the workers
+
+
+def test_worker_init_sets_one_thread():
+    before = torch.get_num_threads(), cv2.getNumThreads()
+    try:
+        torch.set_num_threads(2)
+        cpu.worker_init(0)
+        assert torch.get_num_threads() == 1 and cv2.getNumThreads() == 1
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_matching_runs_with_the_configured_threads(tmp_path, monkeypatch, threads):
+    write_images(tmp_path / "images")
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.jpg b.jpg\n")
+    seen = []
+    original = match_pairs._match
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(match_pairs, "_match", spy)
+    torch.set_num_threads(3 - threads)  # the other count: the run must change it
+    match_pairs.main(small_conf(num_threads=threads), pairs, tmp_path / "images",
+                     tmp_path / "out", weights="random")
+    assert seen == [threads]
+    with pytest.raises(ValueError, match="num_threads must be >= 1"):
+        cpu.configure_main_threads(0)
+
+
+def test_has_fast_bf16_reads_the_cpu_flags():
+    info = Path("/proc/cpuinfo")
+    value = cpu.has_fast_bf16()
+    assert isinstance(value, bool)
+    if info.is_file():
+        flags = next(l for l in info.read_text().splitlines() if l.startswith("flags")).split()
+        assert value == ("amx_bf16" in flags or "avx512_bf16" in flags)
