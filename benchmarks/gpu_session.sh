@@ -25,7 +25,7 @@ nvidia-smi > "$OUT/nvidia-smi.txt" 2>&1
 python -c "import torch; print(torch.__version__, torch.cuda.get_device_name(0))" >> "$OUT/nvidia-smi.txt" 2>&1
 
 [ "$SKIP_BENCH" = 1 ] || timeout 150 python benchmarks/bench_matcher.py --device cuda --models lite full --sizes 640 832 1152 \
-    --variants default fp16 --runs 5 --json "$OUT/bench_matcher.json" > "$OUT/bench_matcher.txt" 2>&1
+    --variants exact fp16 --runs 5 --json "$OUT/bench_matcher.json" > "$OUT/bench_matcher.txt" 2>&1
 echo "bench_matcher rc=$?" >> "$OUT/bench_matcher.txt"
 
 WORK=${WORK:-/tmp/casp_gpu}

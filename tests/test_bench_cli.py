@@ -1,0 +1,63 @@
+"""Argument handling of the matcher benchmark and of the prepared GPU run (no timing, no GPU)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BENCH = REPO / "benchmarks" / "bench_matcher.py"
+GPU = REPO / "benchmarks" / "gpu_matcher.sh"
+ENV = {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _run(cmd, **kw):
+    return subprocess.run(cmd, capture_output=True, text=True, env=ENV, cwd=REPO, timeout=120, **kw)
+
+
+def test_bench_help_and_dry_run():
+    out = _run([sys.executable, str(BENCH), "--help"])
+    assert out.returncode == 0 and "--official" in out.stdout and "alternates" in out.stdout
+    out = _run([sys.executable, str(BENCH), "--device", "cuda", "--models", "lite", "full",
+                "--sizes", "640", "1152", "--variants", "fp16", "bf16", "--batch", "4",
+                "--dry_run"])
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert len(lines) == 2 * 2 * 2 and all(l.startswith("row ") for l in lines)
+    assert all("--device cuda" in l and "--batch 4" in l for l in lines)
+    assert sum("--variant bf16" in l and "--model full" in l for l in lines) == 2
+
+
+def test_bench_official_plan_and_errors(tmp_path):
+    fake = tmp_path / "official"
+    out = _run([sys.executable, str(BENCH), "--models", "lite", "--sizes", "832", "--device",
+                "cpu", "--official", str(fake), "--dry_run"])
+    assert out.returncode == 0, out.stderr
+    kinds = [l.split()[0] for l in out.stdout.splitlines()]
+    assert kinds == ["row", "row", "row", "side"]  # exact, fast, official RSS rows + side by side
+    assert "--variant official" in out.stdout and f"--official {fake}" in out.stdout
+    out = _run([sys.executable, str(BENCH), "--sizes", "640", "--device", "cpu", "--official",
+                str(fake)])
+    assert out.returncode != 0 and "not an exported tree of the official CasP" in out.stderr
+    assert "Traceback" not in out.stderr
+    out = _run([sys.executable, str(BENCH), "--variants", "official", "--device", "cpu"])
+    assert out.returncode == 2 and "needs --official" in out.stderr
+    out = _run([sys.executable, str(BENCH), "--variants", "fp16", "--device", "cpu"])
+    assert out.returncode == 2 and "not available on cpu" in out.stderr
+
+
+def test_gpu_script_help_dry_run_and_bad_argument(tmp_path):
+    out = _run(["bash", str(GPU), "--help"])
+    assert out.returncode == 0 and "--dry-run" in out.stdout and "timeout_s" in out.stdout
+    out = subprocess.run(["bash", str(GPU), "--dry-run"], capture_output=True, text=True,
+                         env={**ENV, "OUT": str(tmp_path / "out")}, cwd=REPO, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert not (tmp_path / "out").exists()  # a dry run writes nothing
+    assert "nvidia-smi" in out.stdout
+    assert out.stdout.count("bench_matcher.py --device cuda") == 2  # single and batched steps
+    rows = [l for l in out.stdout.splitlines() if l.startswith("row ")]
+    assert len(rows) == 2 * 3 * 4 + 2 * 3 * 2
+    assert any("--batch 4" in l and "--variant bf16" in l for l in rows)
+    out = _run(["bash", str(GPU), "--bogus"])
+    assert out.returncode == 2 and "unknown argument" in out.stderr
