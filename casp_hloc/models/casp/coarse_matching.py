@@ -172,11 +172,11 @@ class CoarseMatching(nn.Module):
         for block in rsca.layers:
             cells0 = block(cells0, cells1, p01, h0, w0)
             cells1 = block(cells1, cells0, p10, h1, w1)
-        g1, g0 = gather_cells(cells1, p01), gather_cells(cells0, p10)
 
         # partial softmax over the 4k candidates of each cell (cell layout (n, L16, 4, 4k))
         with self._decision_precision(x8_0):
-            cf0, cf1, g0, g1 = self._full(cells0, cells1, g0, g1)
+            cf0, cf1 = self._full(cells0, cells1)
+            g1, g0 = gather_cells(cf1, p01), gather_cells(cf0, p10)
             logits0 = cf0 @ g1.transpose(-1, -2) / c / self.temperature
             logits1 = cf1 @ g0.transpose(-1, -2) / c / self.temperature
             del g0, g1, cf0, cf1
