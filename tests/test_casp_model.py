@@ -226,3 +226,172 @@ def test_degenerate_window_homography_falls_back_to_a_translation():
     torch.testing.assert_close(q[:2] / q[2], torch.tensor([0.3, 0.1]))      # corner (0,0) -> its target
     H.sum().backward()
     assert torch.isfinite(disp.grad).all()
+
+
+def _randomize_batchnorm(model: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial BatchNorm statistics and affine parameters (the default init is the identity,
+    which would make a RepVGG fusion test blind to the BN folding)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(0.1 * torch.randn(n, generator=g))
+                m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+                m.weight.copy_(0.5 + torch.rand(n, generator=g))
+                m.bias.copy_(0.1 * torch.randn(n, generator=g))
+
+
+def test_fused_repvgg_equals_unfused():
+    """fuse_repvgg() folds the branches: encoder maps agree to float rounding, the coarse
+    decisions are the same, the state_dict keeps the training form, .to() follows the fused
+    convs, and loading a state_dict returns to the three-branch form."""
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    _randomize_batchnorm(model)
+    keys = list(model.state_dict())
+    img0 = torch.from_numpy(textured_image(256, 320, seed=11)).float()[None, None] / 255
+    img1 = torch.from_numpy(textured_image(256, 320, seed=12)).float()[None, None] / 255
+    data = {"image0": img0, "image1": img1}
+    with torch.no_grad():
+        ref = model(data)
+        assert model.fuse_repvgg() is model
+        fused = model(data)
+    assert list(model.state_dict()) == keys
+    for k in ("feat_2x0", "feat_4x0", "feat_8x0", "feat_8x1"):
+        scale = ref[k].abs().max()
+        assert (fused[k] - ref[k]).abs().max() <= 1e-4 * scale, k
+    assert ref["coarse_indices"].shape[1] > 20
+    assert torch.equal(fused["coarse_indices"], ref["coarse_indices"])
+    blocks = [m for m in model.modules() if type(m).__name__ == "RepVGGBlock"]
+    assert all(b.fused is not None for b in blocks)
+    model.double()
+    assert blocks[0].fused.weight.dtype == torch.float64
+    model.float()
+    model.load_state_dict(model.state_dict())
+    assert all(b.fused is None for b in blocks)
+    with torch.no_grad():
+        again = model(data)
+    assert torch.equal(again["feat_8x0"], ref["feat_8x0"])
+
+
+def test_matcher_fuse_repvgg_option():
+    exact = CasPMatcher("random", resize_max=256, threshold=0.0)
+    fused = CasPMatcher("random", resize_max=256, threshold=0.0, fuse_repvgg=True)
+    a, b = textured_image(192, 256, seed=13), textured_image(192, 256, seed=14)
+    r0, r1 = exact.match(a, b), fused.match(a, b)
+    assert len(r1["scores"]) > 0
+    assert abs(len(r1["scores"]) - len(r0["scores"])) <= 0.05 * len(r0["scores"]) + 2
+
+
+def test_chunked_stages_equal_one_call(monkeypatch):
+    """The memory-bounding chunks (full-resolution stages image by image, RSCA keys / values a
+    few cells at a time) give exactly the outputs of one batched call."""
+    from casp_hloc.models.casp.coarse_matching import RegionSelectiveBlock
+
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    _randomize_batchnorm(model)
+    imgs = [torch.from_numpy(textured_image(160, 224, seed=s)).float()[None, None] / 255
+            for s in (21, 22, 23, 24)]
+    data = {"image0": torch.cat(imgs[:2]), "image1": torch.cat(imgs[2:])}
+    with torch.inference_mode():
+        model.chunk_pixels = None
+        one = model(data)
+        model.chunk_pixels = 1
+        monkeypatch.setattr(RegionSelectiveBlock, "gathered_elements", 3000)
+        chunked = model(data)
+    assert one["coarse_indices"].shape[1] > 10
+    for k in ("feat_2x1", "feat_8x0", "rsca_8x0", "rsca_8x1", "coarse_heatmap0_to_1",
+              "coarse_indices", "fine_window0", "fine_window1", "points0", "points1"):
+        assert torch.equal(one[k], chunked[k]), k
+
+
+def test_reverse_probabilities_equal_dense_lookup():
+    """The cell-level reverse lookup equals the dense definition: for token i and candidate j,
+    the probability that j gives to i, or 0 when i is not among j's candidates."""
+    from casp_hloc.models.casp.coarse_matching import (cells_to_raster, prior_candidates,
+                                                       reverse_probabilities)
+
+    g = torch.Generator().manual_seed(0)
+    (h0, w0), (h1, w1), k = (6, 8), (4, 10), 3
+    l0, l1 = h0 * w0 // 4, h1 * w1 // 4
+    p01 = torch.stack([torch.randperm(l1, generator=g)[:k] for _ in range(l0)])[None]
+    p10 = torch.stack([torch.randperm(l0, generator=g)[:k] for _ in range(l1)])[None]
+    q1c = torch.rand(1, l1, 4, 4 * k, generator=g)
+    rev = cells_to_raster(reverse_probabilities(q1c, p01, p10), h0, w0)[0]   # (L8_0, 4k)
+    cand01 = cells_to_raster(prior_candidates(p01, w1 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                             h0, w0)[0]
+    cand10 = cells_to_raster(prior_candidates(p10, w0 // 2)[:, :, None].expand(-1, -1, 4, -1),
+                             h1, w1)[0]
+    q1 = cells_to_raster(q1c, h1, w1)[0]
+    expected = torch.zeros_like(rev)
+    for i in range(h0 * w0):
+        for a, j in enumerate(cand01[i].tolist()):
+            hits = (cand10[j] == i).nonzero().flatten().tolist()
+            if hits:
+                expected[i, a] = q1[j, hits[0]]
+    assert (expected > 0).sum() > 10 and (expected == 0).sum() > 10
+    assert torch.equal(rev, expected)
+
+
+@pytest.fixture(scope="module")
+def warped_pair():
+    """A textured image and a mild homography of it (the shipped weights match it densely)."""
+    import cv2
+
+    a = textured_image(480, 640, seed=3)
+    H = np.array([[0.95, 0.05, 12], [-0.04, 0.97, 8], [2e-5, 1e-5, 1]])
+    return a, cv2.warpPerspective(a, H, (640, 480))
+
+
+@pytest.fixture(scope="module")
+def exact_shipped():
+    return CasPMatcher(resize_max=320)
+
+
+def test_fast_mode_agrees_with_exact(warped_pair, exact_shipped):
+    """fast=True (bf16 stages forced on, so the check runs on any CPU) keeps >= 97 % of the
+    exact matches within 1 px (measured 98.8 % here, 98.0 % on a sacre_coeur pair at 1152 and
+    98.6 % at 640); the float32 fast mode (fused RepVGG + SDPA) keeps >= 99 %."""
+    from casp_hloc.eval.common import match_agreement
+
+    ref = exact_shipped.match(*warped_pair)
+    assert len(ref["scores"]) > 300
+    fast = CasPMatcher(resize_max=320)
+    assert fast.model.fast(bf16=True) is fast.model
+    assert fast.model.precision == "bf16-autocast"
+    agree = match_agreement(ref, fast.match(*warped_pair))
+    assert agree["within_1"] >= 0.97, agree
+    assert agree["same"] < 1.0  # the fast mode really ran another computation
+    fp32 = CasPMatcher(resize_max=320)
+    fp32.model.fast(bf16=False)
+    assert fp32.model.precision == "fp32"
+    assert match_agreement(ref, fp32.match(*warped_pair))["within_1"] >= 0.99
+
+
+def test_fast_option_and_back_to_exact(warped_pair, exact_shipped):
+    from casp_hloc.utils.cpu import has_fast_bf16
+
+    m = CasPMatcher(resize_max=320, fast=True)
+    assert m.model.precision == ("bf16-autocast" if has_fast_bf16() else "fp32")
+    assert m.fingerprint != exact_shipped.fingerprint
+    out = m.match(*warped_pair)
+    assert out["keypoints1"].dtype == np.float32 and len(out["scores"]) > 300
+    m.model.fast(False)
+    ref = exact_shipped.match(*warped_pair)
+    back = m.match(*warped_pair)
+    for k in ("keypoints0", "keypoints1", "scores"):
+        np.testing.assert_array_equal(back[k], ref[k])
+    with pytest.raises(ValueError, match="Unknown bf16 stages"):
+        m.model.fast(bf16=True, bf16_stages=("no_such_stage",))
+
+
+def test_fast_mode_channels_last_option(warped_pair, exact_shipped):
+    from casp_hloc.eval.common import match_agreement
+
+    m = CasPMatcher(resize_max=320)
+    m.model.fast(bf16=False, channels_last=True)
+    assert m.model.low_level_encoder.conv.weight.is_contiguous(memory_format=torch.channels_last)
+    agree = match_agreement(exact_shipped.match(*warped_pair), m.match(*warped_pair))
+    assert agree["within_1"] >= 0.99, agree
