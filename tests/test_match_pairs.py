@@ -48,7 +48,8 @@ def scene(tmp_path_factory):
     write_images(root / "images")
     pairs = root / "pairs.txt"
     pairs.write_text("a.jpg b.jpg\na.jpg sub/c.png\nb.jpg sub/c.png\nb.jpg a.jpg\n")  # 1 duplicate
-    feats, matches = match_pairs.main(small_conf(num_workers=1), pairs, root / "images",
+    # two torch threads everywhere in this module: raw matches are bit-identical at equal thread counts
+    feats, matches = match_pairs.main(small_conf(num_workers=1, num_threads=2), pairs, root / "images",
                                       root / "ref", weights="random")
     return root, pairs, feats, matches
 
@@ -114,7 +115,8 @@ def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
     root, pairs, feats, matches = scene
     out = tmp_path / "out"
     args = ["--images", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
-            "--weights", "random", *OVERRIDES, "num_workers=0"]
+            "--weights", "random", *OVERRIDES, "num_workers=0",
+            "num_threads=2"]  # as the reference run (see the scene fixture)
     proc = _run_cli(args)
     part = out / (matches.name + ".raw") / "part-00000.bin"
     deadline = time.time() + 300
@@ -128,7 +130,7 @@ def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
     assert not (out / feats.name).exists() and not (out / matches.name).exists()
     logging.getLogger("casp_hloc").addHandler(caplog.handler)
     try:
-        f2, m2 = match_pairs.main(small_conf(num_workers=0), pairs, root / "images", out,
+        f2, m2 = match_pairs.main(small_conf(num_workers=0, num_threads=2), pairs, root / "images", out,
                                   weights="random")
     finally:
         logging.getLogger("casp_hloc").removeHandler(caplog.handler)
