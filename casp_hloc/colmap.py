@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import shutil
+import sys
 import time
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass, field
@@ -619,14 +621,119 @@ def triangulate_points(model_dir: str | Path, database_path: str | Path, output_
     return output_dir
 
 
+@contextlib.contextmanager
+def captured_log(path: str | Path, verbose: bool = False) -> Iterator[int]:
+    """Write everything COLMAP (glog, INFO and up) prints during the block into ``path``, by
+    pointing the process' stderr (fd 2) at the file; ``verbose`` also copies the file to the
+    real stderr afterwards. Yields a duplicate of the real stderr's file descriptor (valid
+    inside the block) for output that must still reach the terminal (progress bars).
+    Anything else the process writes to fd 2 meanwhile lands in the file too."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lg = pycolmap.logging
+    old = (lg.minloglevel, lg.stderrthreshold)
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with open(path, "wb") as fh:
+        lg.logtostderr = True
+        lg.minloglevel = 0
+        lg.stderrthreshold = 0
+        os.dup2(fh.fileno(), 2)
+        try:
+            yield saved
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            lg.minloglevel, lg.stderrthreshold = old
+    if verbose:
+        sys.stderr.write(path.read_text(errors="replace"))
+        sys.stderr.flush()
+
+
+_LOG_EVENTS = {
+    "initial_pairs_tried": "Registering initial image pair",
+    "no_initial_pair": "Discarding reconstruction due to no initial pair",
+    "bad_initial_pair": "Discarding reconstruction due to bad initial pair",
+    "too_small": "Discarding reconstruction due to insufficient size",
+    "kept": "Keeping successful reconstruction",
+    "relaxations": "Relaxing the initialization constraints",
+    "failed_registrations": "Could not register, trying another image",
+    "no_images_with_matches": "No images with matches found in the database",
+    "no_model": "Failed to create any sparse model",
+}
+
+
+def mapping_log_summary(path: str | Path) -> dict:
+    """Counts of what COLMAP's incremental mapper reported in a log written by
+    :func:`captured_log` (keys of ``_LOG_EVENTS``), plus its warning/error messages."""
+    counts = dict.fromkeys(_LOG_EVENTS, 0)
+    problems: list[str] = []
+    path = Path(path)
+    if path.is_file():
+        with open(path, errors="replace") as fh:
+            for line in fh:
+                for key, text in _LOG_EVENTS.items():
+                    if text in line:
+                        counts[key] += 1
+                if line[:1] in ("W", "E") and "] " in line:
+                    msg = line.split("] ", 1)[1].strip()
+                    if msg not in problems:
+                        problems.append(msg)
+    counts["messages"] = problems[:20]
+    return counts
+
+
+def mapping_failure_reason(summary: Mapping, options: Mapping | None = None) -> str:
+    """COLMAP's reason (from :func:`mapping_log_summary`) why a mapping run built no model, or
+    no large one, in words, with the thresholds involved (``options``: the mapper options)."""
+    m = dict((options or {}).get("mapper", {}))
+    tri = dict((options or {}).get("triangulation", {}))
+    inl = m.get("init_min_num_inliers", 100)
+    ang = m.get("init_min_tri_angle", 16.0)
+    pose = m.get("abs_pose_min_num_inliers", 30)
+    parts = []
+    if summary.get("no_images_with_matches"):
+        parts.append(f"no image has {options.get('min_num_matches', 15) if options else 15} or "
+                     "more verified matches with another (mapper.min_num_matches)")
+    if summary.get("bad_initial_pair"):
+        two_view = (" (two-view tracks were ignored: triangulation.ignore_two_view_tracks; with "
+                    "2 images every track is two-view)" if tri.get("ignore_two_view_tracks", True)
+                    else "")
+        parts.append(f"{summary['bad_initial_pair']} initial pair(s) were tried and rejected as "
+                     f"'bad initial pair': after triangulating the pair (points need a "
+                     f"triangulation angle >= mapper.init_min_tri_angle={ang:g} deg, halved by "
+                     f"COLMAP's relaxations) and bundle adjustment, fewer than "
+                     f"mapper.abs_pose_min_num_inliers={pose} points were left{two_view}")
+    if summary.get("no_initial_pair") and not summary.get("initial_pairs_tried"):
+        parts.append(f"no initial image pair passed mapper.init_min_num_inliers={inl} verified "
+                     f"inliers and a median triangulation angle >= mapper.init_min_tri_angle="
+                     f"{ang:g} deg (COLMAP relaxed both by half, twice)")
+    if summary.get("too_small"):
+        parts.append(f"{summary['too_small']} model(s) were discarded as smaller than "
+                     "min_model_size")
+    if summary.get("failed_registrations"):
+        parts.append(f"{summary['failed_registrations']} image registration(s) failed (fewer "
+                     f"than mapper.abs_pose_min_num_inliers={pose} PnP inliers within "
+                     f"mapper.abs_pose_max_error={m.get('abs_pose_max_error', 12.0):g} px)")
+    if not parts:
+        parts.append("COLMAP reported no reason")
+    return "; ".join(parts)
+
+
 def incremental_mapping(database_path: str | Path, output_dir: str | Path,
                         image_dir: str | Path | None = None, options: Mapping | None = None,
-                        image_names: list[str] | None = None, num_threads: int = -1,
+                        image_names: list[str] | None = None, num_threads: int = 1,
                         seed: int | None = 0, verbose: bool = False,
                         progress: bool = False) -> list[tuple[Path, dict]]:
-    """COLMAP incremental mapping. Writes each model to ``output_dir/<k>/`` and returns
+    """COLMAP incremental mapping. Writes each model to ``output_dir/<k>/`` and COLMAP's log
+    to ``output_dir/colmap.log`` (see :func:`mapping_log_summary`); returns
     ``[(model_dir, model_stats)]`` sorted by registered images (largest first); an empty
-    list means no model could be built (COLMAP's silent failure made explicit)."""
+    list means no model could be built (COLMAP's silent failure made explicit).
+
+    With a ``seed`` and ``num_threads=1`` the result is a function of the database and the
+    options only (identical run after run); more threads make COLMAP's multi-threaded parts
+    (bundle adjustment, RANSAC) free to order their work differently."""
     opts = _pipeline_options(options, num_threads, seed)
     if image_names:
         opts["image_names"] = list(image_names)
@@ -634,30 +741,34 @@ def incremental_mapping(database_path: str | Path, output_dir: str | Path,
     if output_dir.exists():
         shutil.rmtree(output_dir)
     output_dir.mkdir(parents=True)
-    bar = None
+    num_images = 0
     if progress:
-        from tqdm import tqdm
         with pycolmap.Database.open(str(database_path)) as db:
-            bar = tqdm(total=db.num_images(), desc="Mapping", unit="image")
-    kwargs = {}
-    if bar is not None:
-        kwargs["initial_image_pair_callback"] = lambda: bar.update(2)
-        kwargs["next_image_callback"] = lambda: bar.update(1)
+            num_images = db.num_images()
     _seed(seed)
-    try:
-        with colmap_logging(verbose):
+    with captured_log(output_dir / "colmap.log", verbose) as stderr_fd:
+        bar = stream = None
+        kwargs = {}
+        if progress:
+            from tqdm import tqdm
+            stream = os.fdopen(os.dup(stderr_fd), "w")
+            bar = tqdm(total=num_images, desc="Mapping", unit="image", file=stream)
+            kwargs["initial_image_pair_callback"] = lambda: bar.update(2)
+            kwargs["next_image_callback"] = lambda: bar.update(1)
+        try:
             models = pycolmap.incremental_mapping(str(database_path), str(image_dir or output_dir),
                                                   str(output_dir), options=opts, **kwargs)
-    finally:
-        if bar is not None:
-            bar.close()
+        finally:
+            if bar is not None:
+                bar.close()
+                stream.close()
     out = []
     for idx, rec in models.items():
         d = output_dir / str(idx)
         d.mkdir(exist_ok=True)
         rec.write(str(d))
         out.append((d, model_stats(_model_from_rec(rec, d, with_points2D=False))))
-    out.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"]))
+    out.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"], str(x[0])))
     return out
 
 
@@ -665,14 +776,16 @@ def incremental_mapping(database_path: str | Path, output_dir: str | Path,
 def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: Mapping,
                            max_error: float = 12.0, min_inlier_ratio: float = 0.1,
                            refine_focal_length: bool = False, refine_extra_params: bool = False,
-                           seed: int | None = 0, return_covariance: bool = False) -> dict | None:
+                           seed: int | None = 0, return_covariance: bool = False,
+                           estimate_focal_length: bool = False) -> dict | None:
     """LO-RANSAC P3P + refinement (``pycolmap.estimate_and_refine_absolute_pose``).
 
     ``points2D`` (N,2) hloc-convention pixels (+0.5 applied here), ``points3D`` (N,3),
     ``camera`` dict (not modified). Returns None when fewer than 3 correspondences or no
     model is found, else ``{"R", "t"(cam_from_world), "qvec" (wxyz), "num_inliers",
     "inlier_mask" (N,) bool, "camera" (refined copy)}`` (+ "covariance" (6,6)). The caller
-    applies its own minimum-inlier rule."""
+    applies its own minimum-inlier rule. ``estimate_focal_length``: P4Pf (the camera's focal
+    length is only the start; the estimate is in the returned "camera")."""
     p2d = _to_colmap(points2D)
     p3d = np.asarray(points3D, np.float64).reshape(-1, 3)
     if len(p2d) != len(p3d):
@@ -680,7 +793,8 @@ def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: M
     if len(p2d) < 3:
         return None
     cam = make_camera(camera)  # fresh copy: refinement mutates it
-    est = {"ransac": {"max_error": float(max_error), "min_inlier_ratio": float(min_inlier_ratio)}}
+    est = {"ransac": {"max_error": float(max_error), "min_inlier_ratio": float(min_inlier_ratio)},
+           "estimate_focal_length": bool(estimate_focal_length)}
     if seed is not None:
         est["ransac"]["random_seed"] = int(seed)
     ref = {"refine_focal_length": bool(refine_focal_length),
@@ -737,3 +851,31 @@ def sift_reconstruct(image_dir: str | Path, output_dir: str | Path,
                                  num_threads=num_threads, seed=seed, verbose=verbose)
     timings["mapping"] = time.perf_counter() - t0
     return {"models": models, "timings": timings, "database": database_stats(db)}
+
+
+def sift_extractor(max_num_features: int = 4096, max_num_orientations: int = 1,
+                   peak_threshold: float | None = None, num_threads: int = 1):
+    """A COLMAP SIFT extractor (CPU): returns ``extract(gray (H,W) uint8) -> (keypoints (K,2)
+    float32 hloc convention, scales (K,) float32, descriptors (K,128) uint8)``. COLMAP's
+    keypoints (top-left pixel corner at 0) are shifted by -0.5 here, the one place SIFT
+    keypoints enter the hloc convention."""
+    opts = pycolmap.FeatureExtractionOptions(num_threads=int(num_threads), use_gpu=False)
+    opts.sift.max_num_features = int(max_num_features)
+    opts.sift.max_num_orientations = int(max_num_orientations)
+    if peak_threshold is not None:
+        opts.sift.peak_threshold = float(peak_threshold)
+    with colmap_logging(False):
+        ext = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
+
+    def extract(gray: np.ndarray):
+        gray = np.ascontiguousarray(gray, np.uint8)
+        if gray.ndim != 2:
+            raise ValueError(f"SIFT needs a (H, W) grey image, got shape {gray.shape}")
+        with colmap_logging(False):
+            kps, desc = ext.extract_from_uint8_array(gray)
+        mat = np.asarray(pycolmap.keypoints_to_matrix(kps), np.float64).reshape(-1, 4)
+        xy = colmap_to_hloc(mat[:, :2]).astype(np.float32)
+        d = np.asarray(desc.data, np.uint8).reshape(-1, 128)
+        return xy, mat[:, 2].astype(np.float32), d
+
+    return extract

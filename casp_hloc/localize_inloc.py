@@ -21,8 +21,20 @@ XYZcut lookup (row y, column x = pixel centre (x, y)) and for PnP, where
 :mod:`casp_hloc.colmap` applies COLMAP's +0.5 to match the COLMAP-convention principal point
 (hloc passes the raw keypoints with that principal point: a 0.5 px bias it does not have here).
 
-Outputs: ``results`` (``IMG_0731.JPG qw qx qy qz tx ty tz``, InLoc's submission format; failed
-queries are absent and listed), ``<results>_logs.pkl`` and ``<results>_summary.json``.
+Fallback (``fallback``, on by default; ``--no_fallback`` / ``fallback=False`` turns it off): a
+query that cannot be localized still gets a line, the pose of the retrieved cutout with the
+most matches to it (ties and queries without any match: the earlier in the retrieval list).
+A cutout's pose is estimated from its own scan: a grid of its pixels against their
+``XYZcut`` points (floor frame), P4Pf (focal length estimated) + refinement. Fallbacks are
+counted (``num_fallback``) and named (``fallback``: query -> cutout) in the log and the summary,
+never counted as localized; without the fallback a failed query has no line.
+
+Thresholds: ``ransac.max_error`` is in pixels of the query image (hloc's 48 px for InLoc's
+4032x3024 queries; the ``small_images`` preset scales it for ~400 px images); the log states it
+as a fraction of the median query size.
+
+Outputs: ``results`` (``IMG_0731.JPG qw qx qy qz tx ty tz``, InLoc's submission format, one line
+per localized query and per fallback), ``<results>_logs.pkl`` and ``<results>_summary.json``.
 """
 from __future__ import annotations
 
@@ -51,6 +63,7 @@ confs = {
         "skip_matches": 20,       # ignore a cutout with fewer matches (hloc's notebook: 20)
         "min_num_inliers": 10,    # accept a pose only with at least this many inliers
         "focal_ratio": 28.0 / 36.0,  # f = focal_ratio * max(W, H) (InLoc's iPhone 7 convention)
+        "fallback": True,         # failed queries get a fallback pose (module docs)
         "seed": 0,                # RANSAC seed (None = non-deterministic)
     },
 }
@@ -116,7 +129,7 @@ def lift_matches(dataset_dir: Path, retrieval: dict[str, list[str]], ff, fm,
                 out[q, r] = {"skipped": "not in the matches file"}
                 continue
             if len(m) < max(1, skip_matches):
-                out[q, r] = {"skipped": f"{len(m)} matches"}
+                out[q, r] = {"skipped": f"{len(m)} matches", "num_matches": len(m)}
                 continue
             todo.append((q, m))
         if not todo:
@@ -159,20 +172,73 @@ def correspondences(lifted: list[tuple[str, dict]]) -> dict:
             "skipped": skipped}
 
 
+FALLBACK_RULE = ("pose of the retrieved cutout with the most matches, estimated from the "
+                 "cutout's scan")
+
+
+def cutout_pose(dataset_dir: Path, cutout: str, grid: int = 40, seed: int | None = 0
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    """cam_from_floor (qvec wxyz, t) of a cutout from its own scan: a ``grid`` x ``grid`` lattice
+    of pixel centres with depth against their ``XYZcut`` points moved to the floor frame, P4Pf
+    (focal length estimated, principal point at the image centre) + refinement. None when too
+    few pixels have depth or no pose is found."""
+    xyz = read_xyzcut(scan_file(dataset_dir, cutout))
+    P = read_alignment(alignment_file(dataset_dir, cutout))
+    h, w = xyz.shape[:2]
+    xs = np.unique(np.linspace(0, w - 1, grid).round().astype(int))
+    ys = np.unique(np.linspace(0, h - 1, grid).round().astype(int))
+    gx, gy = np.meshgrid(xs, ys)
+    X = xyz[gy.ravel(), gx.ravel()]
+    ok = np.isfinite(X).all(1)
+    if ok.sum() < 12:
+        return None
+    p2d = np.stack([gx.ravel(), gy.ravel()], 1)[ok].astype(np.float64)
+    p3d = X[ok] @ P[:3, :3].T + P[:3, 3]
+    cam = {"model": "SIMPLE_PINHOLE", "width": w, "height": h,
+           "params": np.array([float(max(w, h)), w / 2.0, h / 2.0])}
+    ret = colmap.estimate_absolute_pose(p2d, p3d, cam, max_error=0.01 * max(w, h), seed=seed,
+                                        estimate_focal_length=True, refine_focal_length=True)
+    if ret is None or ret["num_inliers"] < 0.5 * len(p2d):
+        return None
+    return ret["qvec"], ret["t"]
+
+
+def _fallback(dataset_dir: Path, retrieved: list[str], pairs: list[dict], cache: dict,
+              seed: int | None) -> dict | None:
+    """The fallback of a failed query (module docstring) from its retrieved cutouts and their
+    lifted pairs (``num_matches`` where known)."""
+    order = sorted(range(len(retrieved)), key=lambda k: -pairs[k].get("num_matches", 0))
+    for k in order:
+        r = retrieved[k]
+        if r not in cache:
+            try:
+                cache[r] = cutout_pose(dataset_dir, r, seed=seed)
+            except (FileNotFoundError, ValueError) as err:
+                logger.warning("No fallback pose from cutout %s: %s", r, err)
+                cache[r] = None
+        if cache[r] is not None:
+            n = pairs[k].get("num_matches", 0)
+            return {"pose": cache[r], "source": f"{r} ({n} matches)", "db": r, "num_matches": n}
+    return None
+
+
 def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, results: Path,
          conf: dict | None = None, skip_matches: int | None = None,
-         ransac_thresh: float | None = None, overwrite: bool = False) -> Path:
+         ransac_thresh: float | None = None, fallback: bool | None = None,
+         overwrite: bool = False) -> Path:
     """Localize every query of ``retrieval`` (``query cutout`` lines, names relative to
     ``dataset_dir``) and write the poses file ``results``; returns ``results``.
 
-    ``conf`` overrides ``confs["default"]``; ``skip_matches`` and ``ransac_thresh`` (px) override
-    the conf when given. A finished ``results`` made with the same conf and inputs is kept
+    ``conf`` overrides ``confs["default"]``; ``skip_matches``, ``ransac_thresh`` (px) and
+    ``fallback`` override the conf when given. A finished ``results`` made with the same conf and inputs is kept
     (returned as is); one made with another conf raises unless ``overwrite``."""
     conf = merge(confs["default"], conf or {})
     if skip_matches is not None:
         conf["skip_matches"] = int(skip_matches)
     if ransac_thresh is not None:
         conf["ransac"]["max_error"] = float(ransac_thresh)
+    if fallback is not None:
+        conf["fallback"] = bool(fallback)
     dataset_dir, results = Path(dataset_dir), Path(results)
     for p, what in ((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
                     (features, "features file"), (matches, "matches file")):
@@ -187,11 +253,20 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     ret = parse_retrieval(retrieval)
     if not ret:
         raise ValueError(f"No queries in {retrieval}")
-    poses, logs = {}, {}
+    poses, logs, fallbacks = {}, {}, {}
+    cutout_poses: dict = {}
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         lifted = lift_matches(dataset_dir, ret, ff, fm, conf["skip_matches"])
+        sizes = [max(_image_size(ff, dataset_dir, q)) for q in ret if q in ff]
+        if sizes:
+            logger.info("PnP: LO-RANSAC within %g px (%.2f%% of the median query size, %d px), "
+                        "a pose needs >= %d inliers; cutouts with fewer than %d matches are "
+                        "skipped.", conf["ransac"]["max_error"],
+                        100.0 * conf["ransac"]["max_error"] / max(float(np.median(sizes)), 1.0),
+                        int(np.median(sizes)), conf["min_num_inliers"], conf["skip_matches"])
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
+            pairs = [lifted.pop((q, r), {"skipped": "query has no keypoints"}) for r in retrieved]
             if not (q in ff and h5.KEYPOINTS in ff[q]):
                 status = "no_matches"
                 log["error"] = f"query has no keypoints in {features}"
@@ -199,7 +274,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                 w, h = _image_size(ff, dataset_dir, q)
                 cam = query_camera(w, h)
                 cam["params"][0] = conf["focal_ratio"] * max(w, h)
-                corr = correspondences([(r, lifted.pop((q, r))) for r in retrieved])
+                corr = correspondences(list(zip(retrieved, pairs)))
                 log.update({"camera": cam, "num_matches": corr["num_matches"],
                             "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
                             "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})
@@ -222,8 +297,14 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                         status = "localized"
                         poses[q] = (pnp["qvec"], pnp["t"])
             log["status"] = status
+            if status != "localized" and conf["fallback"]:
+                fb = _fallback(dataset_dir, retrieved, pairs, cutout_poses, conf["seed"])
+                if fb is not None:
+                    fallbacks[q] = fb
+                    log["fallback"] = {k: v for k, v in fb.items() if k != "pose"}
             logs[q] = log
-    return write_outputs(results, poses, logs, conf, inputs, t0)
+    return write_outputs(results, poses, logs, conf, inputs, t0, fallbacks=fallbacks,
+                         fallback_rule=FALLBACK_RULE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -243,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="ignore cutouts with fewer matches (overrides the conf)")
     parser.add_argument("--ransac_thresh", type=float, default=None,
                         help="RANSAC max error in px (overrides the conf)")
+    parser.add_argument("--no_fallback", dest="fallback", action="store_const", const=False,
+                        default=None, help="no pose line for queries that cannot be localized "
+                                           "(default: a fallback pose, see the module docs)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
     return parser

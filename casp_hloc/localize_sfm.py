@@ -11,10 +11,23 @@ estimates ``cam_from_world``. A pose is accepted only with at least ``min_num_in
 inliers (pycolmap "succeeds" with 3). Optionally, the retrieved images are split into
 covisibility clusters and the cluster with the most inliers wins.
 
-Outputs: ``results`` (``name qw qx qy qz tx ty tz``, cam_from_world, localized queries
-only: failures are counted, logged and listed, never replaced by a fallback pose),
-``<results>_logs.pkl`` (per query: status, retrieved images, matches, PnP output) and
-``<results>_summary.json`` (conf, counts, failure reasons).
+Fallback (``fallback``, on by default; ``--no_fallback`` / ``fallback=False`` turns it off): a
+query that cannot be localized (any status but ``localized``) still gets a line, the pose of
+the retrieved database image with the most matches to it (ties: the earlier in the retrieval
+list; hloc uses the top-1 retrieved image); when none of its retrieved images is in the model,
+the pose of the model image that observes the most 3D points. Such queries keep their failure
+status, are never counted as localized, and are counted (``num_fallback``) and named
+(``fallback``: query -> source image) in the log and the summary. Without the fallback a failed
+query has no line (the benchmark servers then count it as not localized).
+
+Thresholds: ``ransac.max_error`` is in pixels of the query image (hloc's 12 px for Aachen's
+~1600 px queries; scale it with the image size, e.g. the mini dataset's 320 px uses 6 px); the
+log states it as a fraction of the median query size.
+
+Outputs: ``results`` (``name qw qx qy qz tx ty tz``, cam_from_world, one line per localized
+query and per fallback), ``<results>_logs.pkl`` (per query: status, retrieved images, matches,
+PnP output, fallback source) and ``<results>_summary.json`` (conf, counts per status, failure
+reasons, fallbacks).
 
 Pixel convention: query keypoints are read from the h5 in the hloc convention (pixel
 centres at integers); :mod:`casp_hloc.colmap` applies COLMAP's +0.5 before PnP. Query
@@ -35,6 +48,7 @@ from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.localization import previous_run_done, run_cli, write_outputs
+from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
 
@@ -44,6 +58,7 @@ confs = {
         "refinement": {"refine_focal_length": False, "refine_extra_params": False},
         "min_num_inliers": 10,            # accept a pose only with at least this many inliers
         "covisibility_clustering": False,
+        "fallback": True,                 # failed queries get a fallback pose (module docs)
         "seed": 0,                        # RANSAC seed (None = non-deterministic)
     },
 }
@@ -124,19 +139,54 @@ def _pose_from(model, qname, qcam, kpq, db_ids, fm, conf):
     return "localized", log
 
 
+FALLBACK_RULE = ("pose of the retrieved database image with the most matches (or, without a "
+                 "retrieved image in the model, of the model image with the most 3D points)")
+
+
+def fallback_pose(model: colmap.SfMModel, qname: str, db_ids: list[int], matches_file
+                  ) -> dict | None:
+    """The fallback of a failed query (module docstring): ``{"pose": (qvec wxyz, t),
+    "source": "<db name> (<n> matches)", "db": name, "num_matches": n}`` or None for an empty
+    model."""
+    best = None
+    for i in db_ids:
+        im = model.images[i]
+        if not im.registered:
+            continue
+        try:
+            n = len(h5.get_matches(matches_file, qname, im.name)[0])
+        except ValueError:
+            n = 0
+        if best is None or n > best[1]:
+            best = (im, n)
+    if best is not None:
+        im, n = best
+        source = f"{im.name} ({n} matches)"
+    else:
+        registered = [im for im in model.images.values() if im.registered]
+        if not registered:
+            return None
+        im = max(registered, key=lambda m: (int((m.point3D_ids >= 0).sum()), m.name))
+        n = 0
+        source = f"{im.name} (no retrieved image in the model: the image with the most 3D points)"
+    return {"pose": (rotmat_to_qvec(im.R), im.t.copy()), "source": source, "db": im.name,
+            "num_matches": n}
+
+
 def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
          matches: Path, results: Path, ransac_thresh: float | None = None,
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
          conf: dict | None = None, min_num_inliers: int | None = None,
-         overwrite: bool = False) -> Path:
+         fallback: bool | None = None, overwrite: bool = False) -> Path:
     """Localize every query of ``queries`` (a query list with intrinsics, a glob of several such
     lists as hloc takes them, or a list of ``(name, camera dict)``) and write the poses file
     ``results``; returns ``results``.
     The positional order is hloc's.
 
     ``conf`` overrides ``confs["default"]``; ``ransac_thresh`` (px),
-    ``covisibility_clustering`` and ``min_num_inliers`` override the conf when given.
-    Queries that fail are absent from ``results`` and listed in the summary/logs."""
+    ``covisibility_clustering``, ``min_num_inliers`` and ``fallback`` override the conf when
+    given. Queries that fail get a fallback pose line (unless ``fallback`` is off) and are
+    listed in the summary/logs."""
     conf = merge(confs["default"], conf or {})
     if ransac_thresh is not None:
         conf["ransac"]["max_error"] = float(ransac_thresh)
@@ -144,6 +194,8 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
         conf["covisibility_clustering"] = bool(covisibility_clustering)
     if min_num_inliers is not None:
         conf["min_num_inliers"] = int(min_num_inliers)
+    if fallback is not None:
+        conf["fallback"] = bool(fallback)
     results = Path(results)
     inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
@@ -162,8 +214,13 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     name_to_id = model.name_to_id()
     logger.info("Localizing %d queries against %s (%d images, %d points).", len(query_list),
                 reference_sfm, len(model.images), len(model.point3D_ids))
+    sizes = [max(int(c["width"]), int(c["height"])) for _, c in query_list]
+    logger.info("PnP: LO-RANSAC within %g px (%.2f%% of the median query size, %d px), a pose "
+                "needs >= %d inliers.", conf["ransac"]["max_error"],
+                100.0 * conf["ransac"]["max_error"] / max(float(np.median(sizes)), 1.0),
+                int(np.median(sizes)), conf["min_num_inliers"])
 
-    poses, logs = {}, {}
+    poses, logs, fallbacks = {}, {}, {}
     missing_db: set = set()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
@@ -202,11 +259,17 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
             log["status"] = status
             if status == "localized":
                 poses[qname] = (log["PnP_ret"]["qvec"], log["PnP_ret"]["t"])
+            elif conf["fallback"]:
+                fb = fallback_pose(model, qname, db_ids, fm)
+                if fb is not None:
+                    fallbacks[qname] = fb
+                    log["fallback"] = {k: v for k, v in fb.items() if k != "pose"}
             logs[qname] = log
     if missing_db:
         logger.warning("%d retrieved image(s) are not in the model, e.g. %s", len(missing_db),
                        sorted(missing_db)[:3])
-    return write_outputs(results, poses, logs, conf, inputs, t0, prepend_camera_name)
+    return write_outputs(results, poses, logs, conf, inputs, t0, prepend_camera_name,
+                         fallbacks=fallbacks, fallback_rule=FALLBACK_RULE)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -228,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="localize per covisibility cluster (overrides the conf)")
     parser.add_argument("--min_num_inliers", type=int, default=None,
                         help="minimum PnP inliers for a pose (overrides the conf)")
+    parser.add_argument("--no_fallback", dest="fallback", action="store_const", const=False,
+                        default=None, help="no pose line for queries that cannot be localized "
+                                           "(default: a fallback pose, see the module docs)")
     parser.add_argument("--prepend_camera_name", action="store_true")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")

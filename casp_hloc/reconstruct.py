@@ -19,8 +19,16 @@ Steps (each resumable, every output written atomically):
 3. **Database** ``outputs/sfm/database.db``: COLMAP's image reader (``camera_mode``,
    ``camera_model``, ``camera_params``), keypoints (hloc convention; the +0.5 COLMAP shift
    is applied inside :mod:`casp_hloc.colmap`), matches, COLMAP RANSAC verification.
-4. **Incremental mapping**; every model goes to ``outputs/sfm/models/<k>``; the largest
-   (most registered images) is copied into ``outputs/sfm``; the others are reported.
+4. **Incremental mapping** (:func:`_map`): a first attempt with ``conf["mapper"]``; while
+   the largest model registers fewer than ``retry_below`` (95 %) of the images, the relaxed
+   ``retries`` follow (lower initialisation / registration thresholds, two-view tracks kept,
+   another seed). Attempt k writes its models to ``outputs/sfm/models/attempt<k>/<i>`` and
+   COLMAP's log to ``outputs/sfm/models/attempt<k>/colmap.log`` (always written, also
+   without ``--verbose``); the largest model of all attempts (most registered images, then
+   most points) is copied into ``outputs/sfm``; the others are reported. With the default
+   ``num_threads=1`` the result depends only on the inputs, the conf and ``seed``: the same
+   seed gives the same model run after run. When no model is built, the error (and
+   ``summary.json``) gives COLMAP's reason per attempt and what to try.
 5. **Summary**: registered images, 3D points, mean track length, mean reprojection
    error, unregistered images, timings, conf -> ``outputs/sfm/summary.json`` (also
    logged) and a top-down picture of cameras and points ``outputs/sfm/reconstruction.png``.
@@ -31,6 +39,7 @@ import argparse
 import json
 import logging
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -51,22 +60,48 @@ confs = {
         "matcher": "casp_sfm",  # preset name of casp_hloc.match_pairs, or a full match_pairs conf
         "pairs": {"exhaustive_max_images": 50, "window": 10},
         "min_match_score": None,
+        # COLMAP RANSAC (E / F / H) on the imported matches; max_error in pixels of the
+        # original images (COLMAP's and hloc's 4 px, meant for ~1000-1600 px photos)
         "verification": {"max_error": 4.0, "max_num_trials": 20000, "min_inlier_ratio": 0.1,
                          "min_num_inliers": 15},
         "skip_geometric_verification": False,
-        # COLMAP IncrementalPipelineOptions (COLMAP's defaults; any key can be overridden).
-        # min_model_size stays 10 even for small sets: a lone smaller model is still kept,
-        # while a lower value makes COLMAP settle for a small first model (measured on
-        # sacre_coeur with OpenCV SIFT: 3/10 images with 3, 10/10 with 10).
+        # COLMAP IncrementalPipelineOptions of the first mapping attempt (COLMAP's defaults;
+        # any key can be overridden). COLMAP itself tries up to init_num_trials initial pairs
+        # and relaxes init_min_num_inliers / init_min_tri_angle by half, twice, before it
+        # gives up. min_model_size stays 10 even for small sets (COLMAP uses
+        # min(10, 0.8 x images)): a lone smaller model is still kept, while a lower value makes
+        # COLMAP settle for a small first model (measured on sacre_coeur with OpenCV SIFT:
+        # 3/10 images with 3, 10/10 with 10).
         "mapper": {
             "min_model_size": 10, "min_num_matches": 15, "multiple_models": True,
+            "max_num_models": 50, "init_num_trials": 200,
             "ba_refine_focal_length": True, "ba_refine_principal_point": False,
             "ba_refine_extra_params": True,
             "mapper": {"init_min_num_inliers": 100, "init_min_tri_angle": 16.0,
-                       "abs_pose_min_num_inliers": 30, "abs_pose_max_error": 12.0,
+                       "init_max_error": 4.0, "abs_pose_min_num_inliers": 30,
+                       "abs_pose_min_inlier_ratio": 0.25, "abs_pose_max_error": 12.0,
                        "filter_max_reproj_error": 4.0, "filter_min_tri_angle": 1.5},
+            "triangulation": {"ignore_two_view_tracks": True, "min_angle": 1.5},
         },
-        "num_threads": -1,
+        # Relaxed retries, run in order while the largest model so far registers fewer than
+        # retry_below x the images: overrides of "mapper" and an offset added to the seed
+        # (a different RANSAC / initial-pair draw). The largest model of all attempts is kept.
+        # Two-view tracks are kept in the retries (an image pair has no others).
+        "retries": [
+            {"seed_offset": 1, "mapper": {
+                "mapper": {"init_min_num_inliers": 50, "init_min_tri_angle": 8.0,
+                           "abs_pose_min_num_inliers": 20, "abs_pose_min_inlier_ratio": 0.15},
+                "triangulation": {"ignore_two_view_tracks": False}}},
+            {"seed_offset": 2, "mapper": {
+                "min_model_size": 3,
+                "mapper": {"init_min_num_inliers": 30, "init_min_tri_angle": 4.0,
+                           "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.1},
+                "triangulation": {"ignore_two_view_tracks": False}}},
+        ],
+        "retry_below": 0.95,
+        # 1 thread: the same model for the same inputs and seed, run after run (COLMAP's
+        # multi-threaded bundle adjustment / RANSAC may order their work differently)
+        "num_threads": 1,
         "seed": 0,
     },
 }
@@ -151,6 +186,65 @@ def draw_model(model: colmap.SfMModel, path: Path, size: int = 800) -> Path:
         raise OSError(f"Could not write {path}")
     os.replace(tmp, path)
     return path
+
+
+# ----------------------------------------------------------------------------- mapping
+def _map(database: Path, models_dir: Path, images: Path, conf: dict, num_images: int,
+         verbose: bool) -> tuple[list[tuple[Path, dict]], list[dict]]:
+    """Run the mapping attempts (``conf["mapper"]``, then each of ``conf["retries"]`` while the
+    largest model so far registers fewer than ``retry_below`` x ``num_images``); attempt k
+    writes into ``models_dir/attempt<k>/``. Returns every model of every attempt, largest
+    first (most registered images, then most points), and one record per attempt."""
+    if models_dir.exists():
+        shutil.rmtree(models_dir)
+    target = conf["retry_below"] * num_images
+    runs = [({}, 0)] + [(r.get("mapper", {}), int(r.get("seed_offset", 0)))
+                        for r in conf["retries"]]
+    models: list[tuple[Path, dict]] = []
+    attempts: list[dict] = []
+    for k, (overrides, offset) in enumerate(runs, 1):
+        if models and models[0][1]["num_reg_images"] >= target:
+            break
+        options = merge(conf["mapper"], overrides)
+        seed = None if conf["seed"] is None else int(conf["seed"]) + offset
+        out = models_dir / f"attempt{k}"
+        if k > 1:
+            best = models[0][1]["num_reg_images"] if models else 0
+            logger.warning("Mapping attempt %d registered at most %d / %d images; retrying with "
+                           "relaxed options %s (seed %s).", k - 1, best, num_images,
+                           json.dumps(overrides), seed)
+        found = colmap.incremental_mapping(database, out, image_dir=images, options=options,
+                                           num_threads=conf["num_threads"], seed=seed,
+                                           verbose=verbose, progress=True)
+        log = colmap.mapping_log_summary(out / "colmap.log")
+        record = {"attempt": k, "seed": seed, "overrides": overrides,
+                  "models": [[s["num_reg_images"], s["num_points3D"]] for _, s in found],
+                  "log": str(out / "colmap.log"), "colmap": log}
+        largest = found[0][1]["num_reg_images"] if found else 0
+        if largest < target:
+            record["reason"] = colmap.mapping_failure_reason(log, options)
+        attempts.append(record)
+        logger.info("Mapping attempt %d: %d model(s) %s (registered images, points)%s.", k,
+                    len(found), record["models"],
+                    f"; COLMAP: {record['reason']}" if "reason" in record else "")
+        models += found
+    models.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"], str(x[0])))
+    return models, attempts
+
+
+def _failure_hints(db_stats: dict) -> str:
+    """What to try when no model could be built."""
+    hints = []
+    if db_stats["num_verified_pairs"] == 0:
+        hints.append("check the matches (no pair survived verification: wrong features/matches "
+                     "files, or a too strict verification.min_num_inliers)")
+    else:
+        hints.append("more matches per pair (a lower matcher threshold, more keypoints)")
+        hints.append("pairs with a wider baseline or more overlap")
+        hints.append("known intrinsics (--camera_params, conf casp_sfm_fixed_intrinsics)")
+        hints.append("looser initialisation, e.g. mapper.mapper.init_min_tri_angle=2 "
+                     "mapper.mapper.abs_pose_min_num_inliers=10")
+    return "Try: " + "; ".join(hints) + "."
 
 
 # ----------------------------------------------------------------------------- main
@@ -254,25 +348,30 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
                               verbose=verbose)
     db_stats = colmap.database_stats(database)
     timings["database"] = time.perf_counter() - t0
-    logger.info("Database: %d images, %d keypoints, %d/%d pairs verified, %d inlier matches.",
-                db_stats["num_images"], db_stats["num_keypoints"], db_stats["num_verified_pairs"],
-                db_stats["num_matched_pairs"], db_stats["num_inlier_matches"])
+    logger.info("Database: %d images, %d keypoints; verification kept %d / %d matches (%.1f%%) "
+                "and %d / %d pairs (the others had fewer than %d inliers within %g px).",
+                db_stats["num_images"], db_stats["num_keypoints"], db_stats["num_inlier_matches"],
+                db_stats["num_matches"],
+                100.0 * db_stats["num_inlier_matches"] / max(db_stats["num_matches"], 1),
+                db_stats["num_verified_pairs"], db_stats["num_matched_pairs"],
+                conf["verification"]["min_num_inliers"], conf["verification"]["max_error"])
 
-    # 4. mapping
+    # 4. mapping: the first attempt, then relaxed retries while the largest model is small
     t0 = time.perf_counter()
-    models = colmap.incremental_mapping(database, sfm_dir / "models", image_dir=images,
-                                        options=conf["mapper"], num_threads=conf["num_threads"],
-                                        seed=conf["seed"], verbose=verbose, progress=True)
+    models, attempts = _map(database, sfm_dir / "models", images, conf, len(names), verbose)
     timings["mapping"] = time.perf_counter() - t0
     summary = {"status": "ok", "conf": json.loads(to_json(conf)), "inputs": inputs,
                "features": str(features), "matches": str(matches), "pairs": str(pairs_path),
                "num_pairs": len(pair_list), "import": import_stats, "database": db_stats,
-               "timings": timings}
+               "attempts": attempts, "timings": timings}
     if not models:
-        summary.update({"status": "failed", "num_models": 0,
-                        "reason": (f"COLMAP built no model from {len(names)} images: "
-                                   f"{db_stats['num_verified_pairs']} verified pairs, "
-                                   f"{db_stats['num_inlier_matches']} inlier matches")})
+        reasons = "; ".join(f"attempt {a['attempt']}: {a['reason']}" for a in attempts)
+        summary.update({"status": "failed", "num_models": 0, "reason": (
+            f"COLMAP built no model from {len(names)} images "
+            f"({db_stats['num_verified_pairs']} verified pairs, "
+            f"{db_stats['num_inlier_matches']} inlier matches). {reasons}. "
+            f"{_failure_hints(db_stats)} COLMAP's log: "
+            f"{attempts[-1]['log']}")})
         _write_json(summary_path, summary)
         raise ReconstructionError(summary["reason"] + f" (see {summary_path})")
 

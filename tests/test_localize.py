@@ -60,36 +60,81 @@ def test_localization_is_exact(setup, tmp_path, clustering):
     assert log["status"] == "localized" and log["PnP_ret"]["num_inliers"] > 50
 
 
-def test_failures_are_counted_not_replaced(setup, tmp_path):
-    d, views, sfm, queries, gt = setup
-    # matches file where every query-db pair is empty -> all queries fail
-    empty = tmp_path / "empty.h5"
+def _empty_matches(d, views, path):
+    """A matches file where every query-db pair is empty (every query fails)."""
     db = [i for i in range(len(views)) if i not in QUERIES]
     for q in QUERIES:
         n = len(h5.read_keypoints(d / "feats.h5", views[q].name))
         for i in db:
-            h5.write_matches(empty, views[q].name, views[i].name, np.full(n, -1, np.int32),
+            h5.write_matches(path, views[q].name, views[i].name, np.full(n, -1, np.int32),
                              np.zeros(n, np.float32))
+    return path
+
+
+def test_failed_queries_get_a_counted_fallback_line(setup, tmp_path):
+    d, views, sfm, queries, gt = setup
+    empty = _empty_matches(d, views, tmp_path / "empty.h5")
     results = localize_sfm.main(sfm, queries, d / "pairs-loc.txt", d / "feats.h5", empty,
                                 tmp_path / "poses.txt")
-    assert read_poses(results) == {}
+    poses = read_poses(results)
+    names = [views[q].name for q in QUERIES]
+    assert sorted(poses) == sorted(names)  # one line per query
     summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
     assert summary["num_localized"] == 0 and summary["status_counts"]["no_matches"] == 2
+    assert summary["num_fallback"] == 2 and sorted(summary["fallback"]) == sorted(names)
+    assert summary["num_without_pose"] == 0
+    # no matches anywhere: the fallback is the first retrieved database image's pose
+    model = colmap.read_model(sfm)
+    first = {}
+    for line in (d / "pairs-loc.txt").read_text().splitlines():
+        q, r = line.split()
+        first.setdefault(q, r)
+    for q in names:
+        im = model.image_by_name(first[q])
+        assert summary["fallback"][q].startswith(first[q])
+        np.testing.assert_allclose(poses[q][0], rotmat_to_qvec(im.R), atol=1e-9)
+        np.testing.assert_allclose(poses[q][1], im.t, atol=1e-9)
+    with open(tmp_path / "poses.txt_logs.pkl", "rb") as f:
+        log = pickle.load(f)["loc"][names[0]]
+    assert log["status"] == "no_matches" and log["fallback"]["db"] == first[names[0]]
+    # the evaluation sees the fallback poses (as a benchmark server would), not as missing
     report = evaluate.evaluate(results, gt, "aachen")
-    assert report["recall"] == [0.0, 0.0, 0.0] and len(report["missing"]) == 2
+    assert report["num_localized"] == 2 and report["missing"] == []
+    # turned off: failed queries have no line, and that is counted too
+    off = localize_sfm.main(sfm, queries, d / "pairs-loc.txt", d / "feats.h5", empty,
+                            tmp_path / "off.txt", fallback=False)
+    assert read_poses(off) == {}
+    s_off = json.loads((tmp_path / "off.txt_summary.json").read_text())
+    assert s_off["num_fallback"] == 0 and s_off["num_without_pose"] == 2
+    assert s_off["conf"]["fallback"] is False
 
 
 def test_min_inlier_rule_and_missing_retrieval(setup, tmp_path):
     d, views, sfm, queries, gt = setup
     retrieval = tmp_path / "ret.txt"
-    db0 = [i for i in range(len(views)) if i not in QUERIES][0]
-    retrieval.write_text(f"{views[QUERIES[0]].name} {views[db0].name}\n")  # second query absent
+    db = [i for i in range(len(views)) if i not in QUERIES]
+    retrieval.write_text("".join(f"{views[QUERIES[0]].name} {views[i].name}\n" for i in db))
+    # the second query is absent from the retrieval
     results = localize_sfm.main(sfm, queries, retrieval, d / "feats.h5", d / "matches.h5",
                                 tmp_path / "poses.txt", min_num_inliers=100000)
     summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
     assert summary["status_counts"]["too_few_inliers"] == 1
     assert summary["status_counts"]["no_retrieval"] == 1
-    assert read_poses(results) == {}
+    assert summary["num_localized"] == 0 and summary["num_fallback"] == 2
+    poses = read_poses(results)
+    model = colmap.read_model(sfm)
+    # too few inliers: the retrieved image with the most matches to the query
+    q0 = views[QUERIES[0]].name
+    counts = {views[i].name: len(h5.get_matches(d / "matches.h5", q0, views[i].name)[0])
+              for i in db}
+    best = max(counts, key=counts.get)
+    assert summary["fallback"][q0] == f"{best} ({counts[best]} matches)"
+    np.testing.assert_allclose(poses[q0][1], model.image_by_name(best).t, atol=1e-9)
+    # nothing retrieved: the model image with the most 3D points
+    q1 = views[QUERIES[1]].name
+    most = max(model.images.values(), key=lambda im: int((im.point3D_ids >= 0).sum()))
+    assert summary["fallback"][q1].startswith(most.name)
+    np.testing.assert_allclose(poses[q1][1], most.t, atol=1e-9)
     # a changed conf over an existing result needs overwrite
     with pytest.raises(ValueError, match="overwrite"):
         localize_sfm.main(sfm, queries, retrieval, d / "feats.h5", d / "matches.h5",
@@ -101,6 +146,7 @@ def test_cli(setup, tmp_path):
     r = subprocess.run([sys.executable, "-m", "casp_hloc.localize_sfm", "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "--covisibility_clustering" in r.stdout
+    assert "--no_fallback" in r.stdout
     # hloc's way: a glob of the day and night lists
     lines = queries.read_text().splitlines(keepends=True)
     (tmp_path / "day_time_queries.txt").write_text(lines[0])
@@ -112,6 +158,13 @@ def test_cli(setup, tmp_path):
     assert len(read_poses(out)) == 2
     s = json.loads((tmp_path / "p.txt_summary.json").read_text())
     assert s["conf"]["ransac"]["max_error"] == 4.0
+    empty = _empty_matches(d, views, tmp_path / "empty.h5")
+    out = localize_sfm.cli(["--reference_sfm", str(sfm), "--queries", str(queries),
+                            "--retrieval", str(d / "pairs-loc.txt"), "--features",
+                            str(d / "feats.h5"), "--matches", str(empty),
+                            "--results", str(tmp_path / "n.txt"), "--no_fallback"])
+    assert read_poses(out) == {}
+    assert json.loads((tmp_path / "n.txt_summary.json").read_text())["conf"]["fallback"] is False
 
 
 @pytest.mark.slow

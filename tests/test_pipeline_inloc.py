@@ -25,7 +25,7 @@ from casp_hloc.datasets import read_manifest
 from casp_hloc.pipelines import inloc as pipeline
 from casp_hloc.utils import h5
 from casp_hloc.utils.parsers import parse_pairs
-from casp_hloc.utils.poses import read_poses
+from casp_hloc.utils.poses import qvec_to_rotmat, read_poses
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -170,7 +170,7 @@ def test_lift_keypoints_bilinear_nearest_and_invalid():
     np.testing.assert_allclose(X2[0, :2], [2.5, 2.5])
 
 
-def test_localize_inloc_without_matches_reports_failures(dataset, tmp_path):
+def test_localize_inloc_without_matches_gets_fallback_lines(dataset, tmp_path):
     pairs = dataset / read_manifest(dataset)["pairs"]
     features, matches = tmp_path / "f.h5", tmp_path / "m.h5"
     plist = parse_pairs(pairs)
@@ -180,10 +180,28 @@ def test_localize_inloc_without_matches_reports_failures(dataset, tmp_path):
     for q, r in plist[1:]:  # the first pair is absent from the matches file altogether
         h5.write_matches(matches, q, r, np.zeros(0, np.int32), np.zeros(0, np.float32))
     results = localize_inloc.main(dataset, pairs, features, matches, tmp_path / "poses.txt")
-    assert results.read_text() == ""
     summary = json.loads(Path(f"{results}_summary.json").read_text())
     assert summary["num_localized"] == 0
     assert set(summary["failed"].values()) == {"no_matches"}
+    queries = list(dict.fromkeys(q for q, _ in plist))
+    poses = read_poses(results)
+    assert sorted(poses) == sorted(Path(q).name for q in queries)  # one line per query
+    assert summary["num_fallback"] == len(queries) and summary["num_without_pose"] == 0
+    # no matches: the first retrieved cutout; its pose is estimated from its own scan
+    truth = {v.name: v for fl in inloc_ds.build_floors(inloc_ds.VARIANTS["small"]).values()
+             for v in fl["cutouts"]}
+    for q in queries:
+        top = next(r for qq, r in plist if qq == q)
+        assert summary["fallback"][q].startswith(top)
+        qvec, t = poses[Path(q).name]
+        R = qvec_to_rotmat(qvec)
+        v = truth[top]
+        assert np.linalg.norm(-R.T @ t - (-v.R.T @ v.t)) < 0.02      # camera centre, metres
+        assert np.degrees(np.arccos(np.clip((np.trace(R @ v.R.T) - 1) / 2, -1, 1))) < 0.5
+    off = localize_inloc.main(dataset, pairs, features, matches, tmp_path / "off.txt",
+                              fallback=False)
+    assert off.read_text() == ""
+    assert json.loads(Path(f"{off}_summary.json").read_text())["num_without_pose"] == len(queries)
 
 
 @pytest.mark.parametrize("module", ["casp_hloc.pipelines.inloc", "casp_hloc.localize_inloc"])

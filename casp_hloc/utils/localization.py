@@ -1,6 +1,13 @@
 """What the localizers (:mod:`casp_hloc.localize_sfm`, :mod:`casp_hloc.localize_inloc`) share:
 query statuses, the check of an earlier run, the outputs beside the poses file
-(``<results>_logs.pkl`` in hloc's layout, ``<results>_summary.json``) and the CLI tail."""
+(``<results>_logs.pkl`` in hloc's layout, ``<results>_summary.json``) and the CLI tail.
+
+Fallback poses: a query that cannot be localized still gets a line in the poses file (the
+benchmark servers expect one per query) when the localizer's ``fallback`` is on; the pose is
+the localizer's documented guess (the retrieved database image with the most matches). The
+query keeps its failure status; fallbacks are counted (``num_fallback``) and named
+(``fallback``: query -> where its pose came from) in the summary and the log, never counted
+as localized."""
 from __future__ import annotations
 
 import json
@@ -42,25 +49,44 @@ def previous_run_done(results: Path, conf: dict, inputs: dict, overwrite: bool, 
 
 
 def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: dict, t0: float,
-                  prepend_camera_name: bool = False) -> Path:
+                  prepend_camera_name: bool = False, fallbacks: dict | None = None,
+                  fallback_rule: str = "") -> Path:
     """Write the poses file, the per-query logs and the summary (each atomically); log the
-    counts per status. ``logs`` maps each query to a dict with its ``status``."""
+    counts per status. ``logs`` maps each query to a dict with its ``status``; ``poses``
+    holds the localized queries, ``fallbacks`` {query: {"pose": (qvec, t), "source": ...}}
+    the failed ones that get a fallback pose line (``fallback_rule`` describes it)."""
     results = Path(results)
     summary_path, logs_path = side_files(results)
+    fallbacks = fallbacks or {}
     counts = Counter(lg["status"] for lg in logs.values())
     n = len(logs)
     failed = {q: lg["status"] for q, lg in logs.items() if lg["status"] != "localized"}
     logger.info("Localized %d / %d queries (%.1f%%); failures: %s", counts["localized"], n,
                 100.0 * counts["localized"] / max(n, 1),
                 {k: v for k, v in counts.items() if k != "localized"} or "none")
-    write_poses(results, poses, prepend_camera_name=prepend_camera_name)
+    if fallbacks:
+        named = ", ".join(f"{q} ({failed[q]} -> {fb['source']})"
+                          for q, fb in sorted(fallbacks.items()))
+        logger.warning("%d failed quer%s got a fallback pose (%s): %s", len(fallbacks),
+                       "y" if len(fallbacks) == 1 else "ies", fallback_rule, named)
+    missing = sorted(set(failed) - set(fallbacks))
+    if missing:
+        logger.warning("%d quer%s have no line in %s (%s), e.g. %s", len(missing),
+                       "y" if len(missing) == 1 else "ies", results,
+                       "fallback off" if not conf.get("fallback", False) else "no fallback pose",
+                       missing[:3])
+    write_poses(results, {**poses, **{q: fb["pose"] for q, fb in fallbacks.items()}},
+                prepend_camera_name=prepend_camera_name)
     tmp = logs_path.with_name(logs_path.name + ".tmp")
     with open(tmp, "wb") as f:
         pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
     os.replace(tmp, logs_path)
     summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
                "num_localized": counts["localized"], "status_counts": {s: counts[s] for s in STATUSES},
-               "failed": failed, "time_s": time.perf_counter() - t0}
+               "failed": failed, "num_fallback": len(fallbacks),
+               "fallback": {q: fb["source"] for q, fb in sorted(fallbacks.items())},
+               "fallback_rule": fallback_rule if fallbacks else None,
+               "num_without_pose": len(missing), "time_s": time.perf_counter() - t0}
     tmp = summary_path.with_name(summary_path.name + ".tmp")
     tmp.write_text(json.dumps(summary, indent=2))
     os.replace(tmp, summary_path)
@@ -73,5 +99,6 @@ def run_cli(parser, main, confs: dict, argv=None) -> Path:
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     out = main(conf=conf, **args)
     s = json.loads(side_files(out)[0].read_text())
-    print(f"Localized {s['num_localized']} / {s['num_queries']} queries -> {out}")
+    extra = f", {s['num_fallback']} with a fallback pose" if s.get("num_fallback") else ""
+    print(f"Localized {s['num_localized']} / {s['num_queries']} queries{extra} -> {out}")
     return out
