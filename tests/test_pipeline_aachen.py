@@ -38,10 +38,11 @@ def dataset(tmp_path_factory) -> Path:
     return aachen_ds.main(dataset_root=tmp_path_factory.mktemp("datasets"), variant="small")
 
 
-def _write_ground_truth_matches(dataset: Path, outputs: Path, num_covis: int) -> dict:
+def _write_ground_truth_matches(dataset: Path, outputs: Path, num_covis: int,
+                                variant: str = "small") -> dict:
     """Exact tracks of the synthetic scene written as the pipeline's four h5 files (database
     features + all database pairs; database + query features + all query-database pairs)."""
-    scene, db, day, night = aachen_ds.build_views(aachen_ds.VARIANTS["small"])
+    scene, db, day, night = aachen_ds.build_views(aachen_ds.VARIANTS[variant])
     views = db + day + night
     tracks = scene.make_tracks(views, num_points=3000, seed=3)
     _, conf = pipeline.resolve_conf(None, mini=True)
@@ -94,6 +95,63 @@ def test_ground_truth_matches_localize_every_query(dataset, tmp_path):
         assert abs(np.linalg.norm(np.array(vals[:4], float)) - 1) < 1e-6
     timings = json.loads((outputs / "timings.json").read_text())
     assert set(STEPS) <= set(timings) and timings["total"] >= timings["triangulation"]
+
+
+@pytest.mark.parametrize("variant", ["small_poses_only", "small_day_only"])
+def test_poses_only_model_and_day_only_dataset(tmp_path, variant, caplog):
+    """A reference model without 3D points gets database pairs from the poses; a dataset
+    without night queries (empty night list) runs, and only its day queries are evaluated."""
+    dataset = aachen_ds.main(dataset_root=tmp_path / "datasets", variant=variant)
+    manifest = read_manifest(dataset)
+    layout = aachen_ds.check_layout(dataset)
+    outputs = tmp_path / "out"
+    paths = _write_ground_truth_matches(dataset, outputs, num_covis=3, variant=variant)
+    _, conf = pipeline.resolve_conf(None, mini=True)
+    with caplog.at_level("INFO", logger="casp_hloc"):
+        results = pipeline.main(outputs=outputs, dataset=dataset, num_covis=3,
+                                conf=merge(conf, {"matcher": {"num_workers": 0}}),
+                                weights="random")
+    ev = json.loads((outputs / "eval.json").read_text())
+    lines = results.read_text().splitlines()
+    assert len(lines) == sum(manifest["num_queries"].values())
+    sfm_pairs = parse_pairs(paths["sfm_pairs"])
+    if variant == "small_poses_only":
+        assert layout["num_points3D"] == 0 and manifest["num_points3D"] == 0
+        assert "has no 3D points" in caplog.text and "from the poses" in caplog.text
+        assert len(sfm_pairs) >= manifest["num_db"] - 1  # every image paired
+        assert {n for p in sfm_pairs for n in p} == {
+            v.name for v in aachen_ds.build_views(aachen_ds.VARIANTS[variant])[1]}
+        assert ev["day"] == [1.0, 1.0, 1.0] and ev["night"] == [1.0, 1.0, 1.0]
+    else:
+        assert layout["num_queries"] == {"day": 2, "night": 0}
+        assert "night query list" in caplog.text and "is empty" in caplog.text
+        assert set(ev) == {"thresholds", "day"} and ev["day"] == [1.0, 1.0, 1.0]
+    summary = json.loads(Path(f"{results}_summary.json").read_text())
+    assert summary["num_localized"] == len(lines) and summary["num_fallback"] == 0
+
+
+def test_pairs_from_poses_picks_near_cameras_looking_alike(tmp_path):
+    from casp_hloc import colmap, pairs_from_poses
+    from casp_hloc.synthetic import look_at
+
+    cam = {"model": "PINHOLE", "width": 100, "height": 80, "params": [80.0, 80.0, 50.0, 40.0]}
+    rows = []
+    for k, x in enumerate([0.0, 1.0, 2.0, 3.0, 10.0]):  # a row of cameras looking along +y
+        R, t = look_at(np.array([x, 0.0, 0.0]), np.array([x, 5.0, 0.0]))
+        rows.append((k + 1, f"c{k}.jpg", 1, R, t))
+    R, t = look_at(np.array([0.5, 0.0, 0.0]), np.array([0.5, -5.0, 0.0]))  # near, looking back
+    rows.append((6, "back.jpg", 1, R, t))
+    model = colmap.write_model(tmp_path / "m", {1: cam}, rows)
+    out = pairs_from_poses.main(model, tmp_path / "p.txt", num_matched=2, max_angle=45)
+    got = {}
+    for line in out.read_text().splitlines():
+        a, b = line.split()
+        got.setdefault(a, []).append(b)
+    assert got["c0.jpg"] == ["c1.jpg", "c2.jpg"]   # nearest first; back.jpg is nearer but opposed
+    assert got["c4.jpg"] == ["c3.jpg", "c2.jpg"]
+    assert sorted(got["back.jpg"]) == ["c0.jpg", "c1.jpg"]  # nobody looks alike: filled by distance
+    out = pairs_from_poses.main(model, tmp_path / "q.txt", num_matched=2, fill=False)
+    assert "back.jpg" not in out.read_text()
 
 
 def test_random_weights_end_to_end_then_resume(dataset, tmp_path):

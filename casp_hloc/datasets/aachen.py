@@ -24,6 +24,9 @@ The mini scene is :mod:`casp_hloc.synthetic` (textured ground, walls and boxes; 
 with mild photometric change, "night" queries darkened, colour-cast, blurred and noisy.
 The reference model's 2D points are exact projections of random surface points plus 0.3 px
 noise (like a SIFT model: it only provides poses, intrinsics and covisibility).
+Variants for tests: ``small`` (6 database images, 2 day + 2 night queries, 160x120 px),
+``small_poses_only`` (the same with a reference model of poses only: no 3D or 2D points, as
+from a rig or another tool) and ``small_day_only`` (no night queries: an empty night list).
 Pixel convention: keypoints are handled in the hloc convention (pixel centres at integers);
 camera parameters are COLMAP's (principal point (W/2, H/2) for a centred camera).
 """
@@ -58,6 +61,7 @@ class Variant:
     num_points: int          # random surface points of the reference model
     num_retrieved: int       # db images per query in the retrieval-style pairs file
     seed: int = 0
+    model_points: bool = True  # False: the reference model has poses only (no 3D points)
 
 
 VARIANTS = {
@@ -65,6 +69,11 @@ VARIANTS = {
     "default": Variant((320, 240), (320, 240), (317, 238), 12, 2, 4, 4, 4000, 4),
     # tests: tiny images, few images
     "small": Variant((160, 120), (160, 120), (158, 118), 6, 1, 2, 2, 1500, 3),
+    # tests: the same, but the reference model has poses only (no 3D points, no 2D points)
+    "small_poses_only": Variant((160, 120), (160, 120), (158, 118), 6, 1, 2, 2, 1500, 3,
+                                model_points=False),
+    # tests: the same, without night queries (an empty night list)
+    "small_day_only": Variant((160, 120), (160, 120), (158, 118), 6, 1, 2, 0, 1500, 3),
 }
 
 
@@ -84,10 +93,22 @@ def image_root(dataset: Path) -> Path:
         f"(or {Path(dataset) / IMAGE_DIRS[1]}); unzip database_and_query_images.zip there")
 
 
+def _num_points3D(model: Path) -> int:
+    """Number of 3D points of a reference model, from the binary header or by counting the
+    lines of ``points3D.txt`` (no model loading)."""
+    if (model / "points3D.bin").is_file():
+        return colmap_binary_counts(model)["points3D"]
+    with open(model / "points3D.txt") as fh:
+        return sum(1 for line in fh if line.strip() and not line.startswith("#"))
+
+
 def check_layout(dataset: Path) -> dict:
-    """Check an Aachen v1.1 folder before any work; return its paths
-    ``{"images", "model", "queries": {"day", "night"}}``. Raises FileNotFoundError /
-    ValueError naming every missing or malformed file or folder."""
+    """Check an Aachen v1.1 folder before any work; return its paths and counts
+    ``{"images", "model", "queries": {"day", "night"}, "num_queries": {"day", "night"},
+    "num_points3D"}``. Raises FileNotFoundError / ValueError naming every missing or
+    malformed file or folder. An empty query list (e.g. a custom dataset without night
+    queries) is allowed (its count is 0); both empty is an error. A reference model without
+    3D points is allowed: the pipeline then pairs the database images from their poses."""
     from ..utils.parsers import parse_image_list
 
     dataset = Path(dataset)
@@ -126,12 +147,18 @@ def check_layout(dataset: Path) -> dict:
         for f in ("cameras", "images"):
             if counts[f] == 0:
                 raise ValueError(f"Reference model file {model / (f + '.bin')} holds no {f}")
-    lists = {k: parse_image_list(p) for k, p in queries.items()}  # errors name file and line
+    # errors name file and line
+    lists = {k: parse_image_list(p, allow_empty=True) for k, p in queries.items()}
+    if not any(lists.values()):
+        raise ValueError(f"Aachen dataset {dataset}: every query list is empty ("
+                         + ", ".join(str(p) for p in queries.values()) + ")")
     missing = [n for lst in lists.values() for n, _ in lst if not (images / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} query image(s) of the query lists are missing in "
                                 f"{images}, e.g. " + ", ".join(missing[:5]))
-    return {"images": images, "model": model, "queries": queries}
+    return {"images": images, "model": model, "queries": queries,
+            "num_queries": {k: len(v) for k, v in lists.items()},
+            "num_points3D": _num_points3D(model)}
 
 
 # ----------------------------------------------------------------------------- generator
@@ -213,6 +240,8 @@ def generate(out: Path, variant: Variant) -> dict:
     cameras, model_images = {}, []
     for i, (v, kp, ids) in enumerate(zip(db, tracks.keypoints, tracks.point_ids)):
         cameras[i + 1] = _camera(v)
+        if not variant.model_points:
+            kp, ids = np.zeros((0, 2)), np.zeros(0, np.int64) - 1
         model_images.append({"image_id": i + 1, "name": v.name, "camera_id": i + 1, "R": v.R,
                              "t": v.t, "xys": kp, "point3D_ids": ids + 1})
     obs: dict[int, list] = {}
@@ -232,6 +261,8 @@ def generate(out: Path, variant: Variant) -> dict:
         points.append({"point3D_id": pid + 1, "xyz": tracks.points3D[pid],
                        "rgb": np.mean(rgb, 0).astype(np.uint8), "error": float(np.mean(errs)),
                        "track": [(i + 1, k) for i, k in track]})
+    if not variant.model_points:
+        points = []
     write_colmap_binary(out / MODEL_DIR, cameras, model_images, points)
 
     # queries: images, intrinsics lists, ground truth, retrieval-style pairs
@@ -252,9 +283,10 @@ def generate(out: Path, variant: Variant) -> dict:
             distractor = order[-1]
             pairs += [f"{v.name} {db[j].name}" for j in top + [distractor]]
         write_text(out / QUERY_LISTS[group], [_camera_line(v) for v in views])
-        write_text(out / "ground_truth" / f"poses_{group}.txt",
-                   pose_lines({v.name: (v.R, v.t) for v in views}))
-        gt[group] = f"ground_truth/poses_{group}.txt"
+        if views:  # an empty list (e.g. day-only) has no ground truth to evaluate
+            write_text(out / "ground_truth" / f"poses_{group}.txt",
+                       pose_lines({v.name: (v.R, v.t) for v in views}))
+            gt[group] = f"ground_truth/poses_{group}.txt"
     pairs_file = f"pairs/pairs-query-gt{variant.num_retrieved}.txt"
     write_text(out / pairs_file, pairs)
     return {"query_pairs": pairs_file, "ground_truth": gt,

@@ -10,7 +10,11 @@ with the same conf; another conf refuses unless --overwrite):
 1. ``check_dataset``: the layout (:func:`casp_hloc.datasets.aachen.check_layout`) and every image
    named by the query lists and the query pairs file, before any matching;
 2. ``covisibility_pairs``: top-``num_covis`` covisible database pairs of the reference model
-   ``3D-models/aachen_v_1_1`` -> ``pairs-db-covis<num_covis>.txt``;
+   ``3D-models/aachen_v_1_1`` -> ``pairs-db-covis<num_covis>.txt``; a reference model without 3D
+   points (poses only, e.g. from a rig or another tool) gets pairs from the poses instead
+   (:mod:`casp_hloc.pairs_from_poses`: the ``num_covis`` nearest cameras whose viewing
+   directions differ by at most ``pairs_max_angle`` degrees), which the dataset check
+   announces;
 3. ``match_database``: :mod:`casp_hloc.match_pairs` over those pairs (mapping mode, keypoints
    merged per image) -> ``feats_<output>.h5``, ``<output>_pairs-db-covis<n>.h5``;
 4. ``triangulation``: :mod:`casp_hloc.triangulation` with the reference poses -> ``sfm_casp/``;
@@ -19,10 +23,13 @@ with the same conf; another conf refuses unless --overwrite):
    -> ``feats_<output>_query.h5``, ``<output>_<query pairs stem>.h5``;
 6. ``localization``: :mod:`casp_hloc.localize_sfm` for the day + night query lists -> the
    submission file ``Aachen-v1.1_casp_hloc_<...>.txt`` (``basename qw qx qy qz tx ty tz``,
-   cam_from_world, as visuallocalization.net wants); failed queries are absent (no fallback);
+   cam_from_world, as visuallocalization.net wants), one line per query: a query that
+   cannot be localized gets localize_sfm's fallback pose (counted and named in the log and
+   the summary; ``localization.fallback=False`` turns it off). An empty query list (e.g. a
+   day-only custom dataset) is skipped, with a warning;
 7. ``evaluate`` (only when ground truth is available, i.e. on the embedded mini dataset):
-   recall at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg) for day and night ->
-   ``eval.json``.
+   recall at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg) for each condition that has
+   queries (day, night) -> ``eval.json``.
 
 Wall times of every step go to ``<outputs>/timings.json``; the resolved conf and inputs to
 ``<outputs>/pipeline.json``. Keypoints in every file are hloc-convention pixels (centres at
@@ -35,7 +42,7 @@ import logging
 from pathlib import Path
 from typing import Mapping
 
-from .. import localize_sfm, match_pairs, pairs_from_covisibility, triangulation
+from .. import localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses, triangulation
 from ..conf import merge
 from ..datasets import aachen as aachen_ds
 from ..datasets.common import read_manifest
@@ -55,6 +62,9 @@ confs: dict[str, dict] = {
         "triangulation": triangulation.confs["default"],
         "localization": localize_sfm.confs["aachen"],
         "num_covis": 20,
+        # reference models without 3D points: database pairs from the poses (pairs_from_poses),
+        # the num_covis nearest cameras whose viewing directions differ by at most this (deg)
+        "pairs_max_angle": 45.0,
     },
 }
 # the embedded mini dataset (320x240 images): one keypoint per lattice node, thresholds scaled
@@ -121,7 +131,16 @@ def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict
         raise FileNotFoundError(f"Query pairs file does not exist: {query_pairs}")
     queries = []
     for group in ("day", "night"):
-        queries += parse_image_list(layout["queries"][group])
+        listed_group = parse_image_list(layout["queries"][group], allow_empty=True)
+        if not listed_group:
+            logger.warning("The %s query list %s is empty: no %s queries are localized or "
+                           "evaluated.", group, layout["queries"][group], group)
+        queries += listed_group
+    logger.info("Queries: %s.", ", ".join(f"{n} {g}" for g, n in layout["num_queries"].items()))
+    if layout["num_points3D"] == 0:
+        logger.warning("The reference model %s has no 3D points (poses only): the database pairs "
+                       "are chosen from the camera poses (casp_hloc.pairs_from_poses) instead of "
+                       "covisibility.", layout["model"])
     listed = {n for n, _ in queries}
     pairs = parse_pairs(query_pairs)
     kept = [p for p in pairs if p[0] in listed]
@@ -189,8 +208,17 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
         timer.skip("covisibility_pairs")
     else:
         with timer.step("covisibility_pairs"):
-            pairs_from_covisibility.main(model=layout["model"], output=paths["sfm_pairs"],
-                                         num_matched=num_covis)
+            if layout["num_points3D"] > 0:
+                pairs_from_covisibility.main(model=layout["model"], output=paths["sfm_pairs"],
+                                             num_matched=num_covis)
+            if layout["num_points3D"] == 0 or not parse_pairs(paths["sfm_pairs"],
+                                                              allow_empty=True):
+                if layout["num_points3D"] > 0:
+                    logger.warning("Covisibility gave no pairs (no two images share a 3D point "
+                                   "of %s); choosing pairs from the camera poses.",
+                                   layout["model"])
+                pairs_from_poses.main(model=layout["model"], output=paths["sfm_pairs"],
+                                      num_matched=num_covis, max_angle=conf["pairs_max_angle"])
     with timer.step("match_database"):
         match_pairs.main(conf=conf["matcher"], pairs=paths["sfm_pairs"], image_dir=layout["images"],
                          features=paths["features"], matches=paths["sfm_matches"],

@@ -121,6 +121,10 @@ def evaluate_groups(dataset: Path, ground_truth: Mapping[str, str], results: Pat
     poses = read_poses(results)  # basenames, like the ground truth
     for group, gt_file in ground_truth.items():
         gt = read_poses(Path(dataset) / gt_file)
+        if not gt:
+            logger.warning("No %s queries in the ground truth %s: %s is not evaluated.", group,
+                           gt_file, group)
+            continue
         report = evaluate({k: v for k, v in poses.items() if k in gt}, gt, kind)
         groups[group] = report["recall"]
         details[group] = {k: report[k] for k in ("num_queries", "num_localized", "missing",

@@ -88,13 +88,13 @@ def parse_retrieval(path) -> dict[str, list[str]]:
     return dict(retrieval)
 
 
-def parse_image_list(path, with_intrinsics: bool = True):
+def parse_image_list(path, with_intrinsics: bool = True, allow_empty: bool = False):
     """Image list, one image per line (``#`` and blank lines skipped).
 
     ``with_intrinsics=True``: lines ``name MODEL WIDTH HEIGHT p1 p2 ...`` -> list of
     ``(name, {"model": str, "width": int, "height": int, "params": float64 array})``; the
     parameters are COLMAP's, in COLMAP's order and pixel convention. Otherwise a list of names
-    (the first field of each line). At least one image is required.
+    (the first field of each line). At least one image is required unless ``allow_empty``.
     """
     images = []
     for lineno, line in enumerate(_read_lines(path), 1):
@@ -118,7 +118,7 @@ def parse_image_list(path, with_intrinsics: bool = True):
             raise ValueError(f"{path}:{lineno}: image size must be positive, got {width}x{height}")
         images.append((name, {"model": model, "width": width, "height": height,
                               "params": params}))
-    if not images:
+    if not images and not allow_empty:
         raise ValueError(f"Image list {path} contains no images")
     return images
 
