@@ -128,6 +128,76 @@ def test_degenerate_inputs(setup, tmp_path):
     assert s["status"] == "failed" and s["database"]["num_inlier_matches"] == 0
 
 
+def _two_views(d, views, tmp_path):
+    lst = tmp_path / "two.txt"
+    lst.write_text(f"{views[0].name}\n{views[1].name}\n")
+    return lst
+
+
+def test_two_view_scene_builds_a_model(setup, tmp_path):
+    """Two images: every track is a two-view track, which COLMAP's first attempt ignores; the
+    retry keeps them and builds the model."""
+    d, views, tracks, params = setup
+    out = reconstruct.main(d / "images", tmp_path / "o", conf=FAST, camera_model="PINHOLE",
+                           camera_params=params, image_list=_two_views(d, views, tmp_path),
+                           features=d / "feats.h5", matches=d / "matches.h5")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["num_reg_images"] == 2 and s["num_points3D"] > 100
+    assert s["attempts"][0]["models"] == [] and "bad initial pair" in s["attempts"][0]["reason"]
+    assert len(s["attempts"]) == 2 and s["attempts"][1]["models"][0][0] == 2
+    model = colmap.read_model(out)
+    a, b = (model.image_by_name(v.name) for v in views[:2])
+    rel_est, rel_gt = b.R @ a.R.T, views[1].R @ views[0].R.T  # relative rotation is exact
+    assert evaluate.rotation_error(rel_est, rel_gt) < 0.05
+
+
+def test_failure_gives_colmaps_reason_without_verbose(setup, tmp_path, capfd):
+    d, views, tracks, params = setup
+    with pytest.raises(reconstruct.ReconstructionError) as err:
+        reconstruct.main(d / "images", tmp_path / "o", conf={**FAST, "retries": []},
+                         camera_model="PINHOLE", camera_params=params,
+                         image_list=_two_views(d, views, tmp_path),
+                         features=d / "feats.h5", matches=d / "matches.h5")
+    msg = str(err.value)
+    assert "bad initial pair" in msg and "abs_pose_min_num_inliers=30" in msg
+    assert "ignore_two_view_tracks" in msg and "Try:" in msg
+    log = tmp_path / "o" / "sfm" / "models" / "attempt1" / "colmap.log"
+    assert str(log) in msg and "Discarding reconstruction due to bad initial pair" in log.read_text()
+    assert "Discarding reconstruction" not in capfd.readouterr().err  # COLMAP's log stays quiet
+    s = json.loads((tmp_path / "o" / "sfm" / "summary.json").read_text())
+    assert s["status"] == "failed" and s["attempts"][0]["colmap"]["bad_initial_pair"] > 0
+
+
+def test_relaxed_retry_after_a_failed_first_attempt(setup, tmp_path):
+    d, views, tracks, params = setup
+    conf = {**FAST, "mapper": {"mapper": {"init_min_num_inliers": 10 ** 6}}}
+    out = reconstruct.main(d / "images", tmp_path / "o", conf=conf, camera_model="PINHOLE",
+                           camera_params=params, features=d / "feats.h5",
+                           matches=d / "matches.h5")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["num_reg_images"] == len(views)
+    first, second = s["attempts"]
+    assert first["models"] == [] and "init_min_num_inliers=1000000" in first["reason"]
+    assert second["seed"] == 1 and second["models"][0][0] == len(views)
+    assert "reason" not in second
+
+
+def test_same_seed_same_model(setup, tmp_path):
+    d, views, tracks, params = setup
+    models = []
+    for k in range(2):
+        out = reconstruct.main(d / "images", tmp_path / f"o{k}", conf=FAST, camera_mode="single",
+                               features=d / "feats.h5", matches=d / "matches.h5")
+        models.append(colmap.read_model(out))
+    a, b = models
+    assert sorted(a.name_to_id()) == sorted(b.name_to_id())
+    for name in a.name_to_id():
+        ia, ib = a.image_by_name(name), b.image_by_name(name)
+        np.testing.assert_array_equal(ia.R, ib.R)
+        np.testing.assert_array_equal(ia.t, ib.t)
+    np.testing.assert_array_equal(a.xyz[np.argsort(a.point3D_ids)], b.xyz[np.argsort(b.point3D_ids)])
+
+
 def test_cli(setup, tmp_path):
     d, views, tracks, params = setup
     r = subprocess.run([sys.executable, "-m", "casp_hloc.reconstruct", "--help"],
