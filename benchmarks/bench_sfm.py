@@ -13,7 +13,8 @@ kept fixed, for both) and the same mapper seed.
 
 A third method, ``sift_h5``, feeds OpenCV SIFT + mutual-NN ratio-test matches through the
 same hloc-h5 -> ``reconstruct`` route as CasP (a real-data check of that route that needs
-no weights).
+no weights); ``colmap_sift_h5`` does the same with COLMAP's SIFT written by
+``casp_hloc.match_sift``.
 
 Reported per (dataset, method): wall time (and its parts), registered images, 3D points,
 mean track length, mean reprojection error; for Strecha also the camera-centre error
@@ -166,12 +167,20 @@ def sift_h5(images: Path, out: Path, names: list[str], pairs: list[tuple[str, st
     return feats, matches
 
 
-def run_sift_h5(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -> dict:
-    """Our reconstruct on OpenCV-SIFT h5 files: the import route CasP uses, on real data."""
+def run_sift_h5(images: Path, out: Path, gt: dict | None, args, cam: dict | None,
+                colmap_sift: bool = False) -> dict:
+    """Our reconstruct on OpenCV-SIFT (or, ``colmap_sift``, casp_hloc.match_sift) h5 files: the
+    import route CasP uses, on real data."""
     names = list_images(images)
     pairs = reconstruct.pairs_for_images(names)
     t0 = time.perf_counter()
-    feats, matches = sift_h5(images, out, names, pairs)
+    if colmap_sift:
+        from casp_hloc import match_sift
+        out.mkdir(parents=True, exist_ok=True)
+        feats = out / "feats-colmap-sift.h5"
+        matches = match_sift.main(images, feats, out / "matches-colmap-sift.h5")
+    else:
+        feats, matches = sift_h5(images, out, names, pairs)
     t_feat = time.perf_counter() - t0
     conf = {"num_threads": args.num_threads}
     kw = {}
@@ -231,9 +240,10 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--datasets", nargs="+",
                    default=["sacre_coeur", "fountain-P11", "Herz-Jesus-P8"])
     p.add_argument("--methods", nargs="+", default=["sift", "casp"],
-                   choices=["sift", "sift_h5", "casp"],
+                   choices=["sift", "sift_h5", "colmap_sift_h5", "casp"],
                    help="sift: COLMAP's pipeline; sift_h5: OpenCV SIFT h5 files through our "
-                        "reconstruct (the import route CasP uses); casp: CasP matches")
+                        "reconstruct (the import route CasP uses); colmap_sift_h5: COLMAP SIFT h5 "
+                        "files (casp_hloc.match_sift) through it; casp: CasP matches")
     p.add_argument("--weights", default=None, help="CasP weights (name or path); default: shipped")
     p.add_argument("--matcher_conf", default="casp_sfm", help="match_pairs preset for CasP")
     p.add_argument("--resize_max", type=int, default=None, help="override the matcher's resize_max")
@@ -262,7 +272,8 @@ def main(argv=None) -> list[dict]:
             if out.exists():
                 shutil.rmtree(out)
             logger.info("=== %s / %s ===", ds, method)
-            fn = {"sift": run_sift, "sift_h5": run_sift_h5, "casp": run_casp}[method]
+            fn = {"sift": run_sift, "sift_h5": run_sift_h5, "casp": run_casp,
+                  "colmap_sift_h5": lambda *a: run_sift_h5(*a, colmap_sift=True)}[method]
             row = fn(images, out, gt, args, cam)
             row.update(dataset=ds, method=method, num_images_dataset=n_images,
                        weights=args.weights if method == "casp" else None,

@@ -576,9 +576,10 @@ def verify_with_known_poses(database_path: str | Path, model_dir: str | Path,
              "median_inlier_ratio": float(np.median(r)) if len(r) else 0.0,
              "min_inlier_ratio": float(r.min()) if len(r) else 0.0,
              "max_inlier_ratio": float(r.max()) if len(r) else 0.0}
-    logger.info("Known-pose verification: %d/%d matches kept over %d pairs "
-                "(inlier ratio mean %.3f, median %.3f, min %.3f, max %.3f)", kept, total,
-                stats["pairs"], stats["mean_inlier_ratio"], stats["median_inlier_ratio"],
+    logger.info("Known-pose verification: %d/%d matches kept over %d pairs, the others farther "
+                "than %g px from their epipolar lines (inlier ratio mean %.3f, median %.3f, "
+                "min %.3f, max %.3f)", kept, total, stats["pairs"], max_error,
+                stats["mean_inlier_ratio"], stats["median_inlier_ratio"],
                 stats["min_inlier_ratio"], stats["max_inlier_ratio"])
     return stats
 

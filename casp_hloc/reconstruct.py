@@ -339,6 +339,12 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
     import_stats = import_features_and_matches(database, name_to_id, Path(features), Path(matches),
                                                pair_list, conf["min_match_score"], cfg,
                                                skip_missing_pairs=skip_missing)
+    logger.info("Imported %d keypoints (%d / %d images with keypoints), %d matches over %d pairs "
+                "(%d empty%s).", import_stats["num_keypoints"],
+                import_stats["images_with_keypoints"], len(names), import_stats["matches"],
+                import_stats["pairs"], import_stats["empty"],
+                f", matches with score <= {conf['min_match_score']} dropped"
+                if conf["min_match_score"] is not None else "")
     if not skip_ver:
         v = conf["verification"]
         colmap.verify_matches(database, pairs_path, max_error=v["max_error"],

@@ -6,7 +6,8 @@
 Steps: a database mirroring the reference model's ids; keypoints from the features h5
 (hloc convention, pixel centres at integers; the +0.5 COLMAP shift is applied inside
 :mod:`casp_hloc.colmap`); matches of every pair; verification (default: the known-pose
-epipolar filter, threshold ``max_epipolar_error`` px; or COLMAP RANSAC; or none); then
+epipolar filter, threshold ``max_epipolar_error`` px of the original images, converted to
+the normalised plane per camera with its focal length; or COLMAP RANSAC; or none); then
 COLMAP's ``triangulate_points`` with the reference poses (and intrinsics) fixed. The model
 is written into ``sfm_dir`` together with ``triangulation.json`` (conf, inputs, stats).
 """
@@ -217,8 +218,16 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                                              min_inlier_ratio=r["min_inlier_ratio"],
                                              min_num_inliers=r["min_num_inliers"],
                                              seed=conf["seed"], verbose=verbose)
+        logger.info("RANSAC verification (%g px) kept %d / %d matches (%.1f%%) and %d / %d pairs "
+                    "(the others had fewer than %d inliers).", r["max_error"],
+                    verify_stats["num_inlier_matches"], verify_stats["num_matches"],
+                    100.0 * verify_stats["num_inlier_matches"]
+                    / max(verify_stats["num_matches"], 1),
+                    verify_stats["num_verified_pairs"], verify_stats["num_matched_pairs"],
+                    r["min_num_inliers"])
     else:
         verify_stats = {}
+        logger.info("No verification: every imported match is triangulated.")
 
     tmp = sfm_dir / ".triangulation.tmp"
     if tmp.exists():
