@@ -17,7 +17,12 @@ pycolmap 4.2 pitfalls handled here (see the project's pycolmap notes):
 * ``incremental_mapping`` returning ``{}`` becomes an explicit, reported outcome;
 * PnP applies its own minimum-inlier rule (pycolmap "succeeds" with 3 points) and never
   mutates the caller's camera;
-* COLMAP/glog output is silenced (and glog's temp-dir log files avoided) unless verbose.
+* COLMAP/glog output is silenced (and glog's temp-dir log files avoided) unless verbose;
+  the incremental mapper's log is always captured into a file (:func:`captured_log`), so a
+  failed mapping can be explained (:func:`mapping_failure_reason`) without verbose;
+* mapping is single-threaded by default: with a seed, the same database gives the same model;
+* COLMAP SIFT (:func:`sift_extractor`) for baselines without CasP weights, keypoints moved to
+  the hloc convention here.
 """
 from __future__ import annotations
 

@@ -52,7 +52,7 @@ from .datasets.inloc import alignment_file, query_camera, read_alignment, read_x
 from .utils import h5
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
-from .utils.localization import previous_run_done, run_cli, write_outputs
+from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -257,13 +257,10 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     cutout_poses: dict = {}
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         lifted = lift_matches(dataset_dir, ret, ff, fm, conf["skip_matches"])
-        sizes = [max(_image_size(ff, dataset_dir, q)) for q in ret if q in ff]
-        if sizes:
-            logger.info("PnP: LO-RANSAC within %g px (%.2f%% of the median query size, %d px), "
-                        "a pose needs >= %d inliers; cutouts with fewer than %d matches are "
-                        "skipped.", conf["ransac"]["max_error"],
-                        100.0 * conf["ransac"]["max_error"] / max(float(np.median(sizes)), 1.0),
-                        int(np.median(sizes)), conf["min_num_inliers"], conf["skip_matches"])
+        log_pnp_threshold(conf["ransac"]["max_error"],
+                          [max(_image_size(ff, dataset_dir, q)) for q in ret if q in ff],
+                          conf["min_num_inliers"],
+                          f"; cutouts with fewer than {conf['skip_matches']} matches are skipped")
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
             pairs = [lifted.pop((q, r), {"skipped": "query has no keypoints"}) for r in retrieved]

@@ -47,7 +47,7 @@ from . import colmap
 from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_lists, parse_retrieval
-from .utils.localization import previous_run_done, run_cli, write_outputs
+from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
 from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
@@ -214,11 +214,9 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     name_to_id = model.name_to_id()
     logger.info("Localizing %d queries against %s (%d images, %d points).", len(query_list),
                 reference_sfm, len(model.images), len(model.point3D_ids))
-    sizes = [max(int(c["width"]), int(c["height"])) for _, c in query_list]
-    logger.info("PnP: LO-RANSAC within %g px (%.2f%% of the median query size, %d px), a pose "
-                "needs >= %d inliers.", conf["ransac"]["max_error"],
-                100.0 * conf["ransac"]["max_error"] / max(float(np.median(sizes)), 1.0),
-                int(np.median(sizes)), conf["min_num_inliers"])
+    log_pnp_threshold(conf["ransac"]["max_error"],
+                      [max(int(c["width"]), int(c["height"])) for _, c in query_list],
+                      conf["min_num_inliers"])
 
     poses, logs, fallbacks = {}, {}, {}
     missing_db: set = set()

@@ -204,3 +204,14 @@ def test_strecha_triangulate_and_localize_with_sift(shared_dir, tmp_path):
     assert report["num_localized"] == 2
     for rot, trans in report["errors"].values():
         assert rot < 0.5 and trans < 0.05
+
+
+def test_pnp_threshold_is_checked_against_the_image_size(caplog):
+    from casp_hloc.utils.localization import log_pnp_threshold
+    with caplog.at_level("INFO", logger="casp_hloc"):
+        log_pnp_threshold(12.0, [1600, 1600, 1200], 10)  # hloc's Aachen threshold: fine
+    assert "0.75% of the median query size" in caplog.text and "WARNING" not in caplog.text
+    caplog.clear()
+    with caplog.at_level("INFO", logger="casp_hloc"):
+        log_pnp_threshold(48.0, [320], 10)  # InLoc's 48 px on small images
+    assert "is large for 320 px queries" in caplog.text

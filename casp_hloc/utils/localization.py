@@ -18,6 +18,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
+
 from ..conf import merge, parse_overrides, to_json
 from .poses import write_poses
 
@@ -25,6 +27,29 @@ logger = logging.getLogger("casp_hloc")
 
 STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
             "too_few_inliers")
+
+
+THRESHOLD_RANGE = (0.002, 0.03)  # PnP threshold / image size usually chosen (hloc's presets)
+
+
+def log_pnp_threshold(max_error: float, sizes: list[int], min_num_inliers: int,
+                      extra: str = "") -> None:
+    """Log the PnP threshold in pixels and as a fraction of the median query size (long side);
+    warn when that fraction is outside :data:`THRESHOLD_RANGE` (thresholds are in pixels and
+    must be scaled with the image size: hloc's 12 px are for ~1600 px Aachen queries, 48 px for
+    4032 px InLoc queries)."""
+    if not sizes:
+        return
+    size = float(np.median(sizes))
+    frac = max_error / max(size, 1.0)
+    logger.info("PnP: LO-RANSAC within %g px (%.2f%% of the median query size, %d px); a pose "
+                "needs >= %d inliers%s.", max_error, 100 * frac, size, min_num_inliers, extra)
+    lo, hi = THRESHOLD_RANGE
+    if not lo <= frac <= hi:
+        logger.warning("The PnP threshold %g px is %s for %d px queries (%.2f%% of the size; the "
+                       "presets use %.1f-%.1f%%): scale ransac.max_error with the image size.",
+                       max_error, "large" if frac > hi else "small", size, 100 * frac,
+                       100 * lo, 100 * hi)
 
 
 def side_files(results: Path) -> tuple[Path, Path]:
