@@ -99,8 +99,9 @@ confs = {
                 "triangulation": {"ignore_two_view_tracks": False}}},
         ],
         "retry_below": 0.95,
-        # 1 thread: the same model for the same inputs and seed, run after run (COLMAP's
-        # multi-threaded bundle adjustment / RANSAC may order their work differently)
+        # 1 thread: the same model for the same inputs and seed, run after run (tested); with
+        # more threads COLMAP's parallel parts are free to schedule work differently, and
+        # repeatability is not guaranteed
         "num_threads": 1,
         "seed": 0,
     },
@@ -210,9 +211,9 @@ def _map(database: Path, models_dir: Path, images: Path, conf: dict, num_images:
         out = models_dir / f"attempt{k}"
         if k > 1:
             best = models[0][1]["num_reg_images"] if models else 0
-            logger.warning("Mapping attempt %d registered at most %d / %d images; retrying with "
-                           "relaxed options %s (seed %s).", k - 1, best, num_images,
-                           json.dumps(overrides), seed)
+            logger.warning("The largest model after %d attempt(s) registers %d / %d images; "
+                           "retrying with relaxed options %s (seed %s).", k - 1, best,
+                           num_images, json.dumps(overrides), seed)
         found = colmap.incremental_mapping(database, out, image_dir=images, options=options,
                                            num_threads=conf["num_threads"], seed=seed,
                                            verbose=verbose, progress=True)

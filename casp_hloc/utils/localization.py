@@ -90,10 +90,11 @@ def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: di
                 100.0 * counts["localized"] / max(n, 1),
                 {k: v for k, v in counts.items() if k != "localized"} or "none")
     if fallbacks:
-        named = ", ".join(f"{q} ({failed[q]} -> {fb['source']})"
-                          for q, fb in sorted(fallbacks.items()))
-        logger.warning("%d failed quer%s got a fallback pose (%s): %s", len(fallbacks),
-                       "y" if len(fallbacks) == 1 else "ies", fallback_rule, named)
+        items = sorted(fallbacks.items())
+        named = ", ".join(f"{q} ({failed[q]} -> {fb['source']})" for q, fb in items[:20])
+        more = f", ... ({len(items) - 20} more in {summary_path.name})" if len(items) > 20 else ""
+        logger.warning("%d failed quer%s got a fallback pose (%s): %s%s", len(fallbacks),
+                       "y" if len(fallbacks) == 1 else "ies", fallback_rule, named, more)
     missing = sorted(set(failed) - set(fallbacks))
     if missing:
         logger.warning("%d quer%s have no line in %s (%s), e.g. %s", len(missing),
