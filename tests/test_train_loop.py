@@ -210,6 +210,15 @@ def test_continued_segment_decays_from_the_stopping_rate(photos, tmp_path):
     main(merge(conf, {"max_steps": 12}), photos, run, max_steps=14, resume=True, num_threads=1,
          lr_on_extend="continue")
     assert len(_lrs(run)) == 14
+    # "restart" drops a continued segment even when the horizon does not change again (a run
+    # extended with "continue" from the floor would otherwise stay at the floor)
+    assert torch.load(run / "last.pt", map_location="cpu", weights_only=False)["lr_segment"] is not None
+    main(merge(conf, {"max_steps": 14}), photos, run, max_steps=14, resume=True, num_threads=1,
+         lr_on_extend="restart")
+    assert torch.load(run / "last.pt", map_location="cpu", weights_only=False)["lr_segment"] is None
+    main(merge(conf, {"max_steps": 14}), photos, run, max_steps=15, resume=True, num_threads=1,
+         lr_on_extend="restart")
+    assert _lrs(run)[-1] == pytest.approx(lr_at(14, merge(conf, {"max_steps": 15})))
 
 
 def test_cpu_bf16_autocast_trains(photos, tmp_path):

@@ -311,7 +311,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             segment = {"start_step": step, "start_lr": stopped_at}
             logger.info("max_steps %d -> %d: the lr decays from %.3g (where it stopped) to the floor",
                         old_max, conf["max_steps"], stopped_at)
-        elif conf["max_steps"] != old_max and lr_on_extend == "restart":
+        elif lr_on_extend == "restart":  # the conf's warm-up + cosine, also over an earlier extension
             segment = None
         torch.set_rng_state(ckpt["rng"]["torch"])
         np.random.set_state(ckpt["rng"]["numpy"])
