@@ -255,9 +255,14 @@ def _forward_child(images: str, pairs: str, weights: list, threads: int, fast: b
             w = item
     conf["fast"] = fast
     m = CasPMatcher(w, device="cpu", **conf)
-    todo = parse_pairs(Path(pairs))[:batch_size]
-    batch = [(*m.prepare(read_image(Path(images) / a, grayscale=True)),
-              *m.prepare(read_image(Path(images) / b, grayscale=True))) for a, b in todo]
+    batch = []  # the first pairs whose network sizes agree (a forward batches only equal sizes)
+    for a, b in parse_pairs(Path(pairs)):
+        item = (*m.prepare(read_image(Path(images) / a, grayscale=True)),
+                *m.prepare(read_image(Path(images) / b, grayscale=True)))
+        if not batch or (item[0].shape, item[2].shape) == (batch[0][0].shape, batch[0][2].shape):
+            batch.append(item)
+        if len(batch) == batch_size:
+            break
     m.match_prepared(batch)
     times = []
     for _ in range(runs):
