@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from casp_hloc.eval import homography, relpose  # noqa: E402
+from casp_hloc.utils import io  # noqa: E402
 
 logger = logging.getLogger("casp_hloc")
 SHARED = ROOT.parent / "shared"
@@ -127,9 +128,7 @@ def main(weights: str | None, label: str, outputs: Path, quick: bool = False, re
     result["checks"] = checks(result)
     result["time_s"] = round(time.perf_counter() - t0, 1)
     path = out / "protocol.json"
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=str))
-    tmp.replace(path)
+    io.write_json(path, result, indent=2, default=str)
     print(table([result]))
     return path
 

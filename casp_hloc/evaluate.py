@@ -15,14 +15,13 @@ camera centres for SfM accuracy against ground truth.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from .utils import io
 from .utils.poses import Pose, qvec_to_rotmat, read_poses
 from .utils.cli import parse_args, run as run_cli_main
 
@@ -175,13 +174,8 @@ def main(results: Path, ground_truth: Path, thresholds: str = "aachen",
                 report["median_translation_m"], report["median_rotation_deg"])
     if output is None:
         return None
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(output.name + ".tmp")
     errors = {k: list(v) for k, v in report["errors"].items()}
-    tmp.write_text(json.dumps({**report, "errors": errors}, indent=2))
-    os.replace(tmp, output)
-    return output
+    return io.write_json(output, {**report, "errors": errors}, indent=2)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from pathlib import Path
 
 from tqdm import tqdm
 
 from . import colmap
+from .utils import io
 from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -41,12 +41,7 @@ def main(model: Path, output: Path, num_matched: int) -> Path:
     if lonely:
         logger.warning("%d image(s) share no 3D point with any other image", lonely)
     logger.info("Found %d pairs.", len(lines))
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(output.name + ".tmp")
-    tmp.write_text("".join(lines))
-    os.replace(tmp, output)
-    return output
+    return io.write_text(output, "".join(lines))
 
 
 def build_parser() -> argparse.ArgumentParser:

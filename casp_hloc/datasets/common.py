@@ -2,7 +2,8 @@
 
 * where the datasets are cached (:func:`default_root`) and how a generated dataset is
   recognised (a ``casp_hloc_mini.json`` manifest written last) and (re)built atomically
-  (:func:`build_cached`: generate into a sibling temp folder, then ``os.replace``);
+  (:func:`build_cached`: generate into a sibling temp folder, then rename it with
+  :func:`casp_hloc.utils.io.replace`);
 * photometric changes for query images (:func:`photometric`);
 * a writer for COLMAP's legacy binary model format (``cameras.bin``, ``images.bin``,
   ``points3D.bin``, as the Aachen v1.1 reference model is distributed), pure numpy/struct.
@@ -24,6 +25,7 @@ from typing import Callable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from ..utils import io
 from ..utils.pixels import hloc_to_colmap
 from ..utils.poses import rotmat_to_qvec
 
@@ -84,14 +86,14 @@ def build_cached(target: Path, identity: Mapping, generate: Callable[[Path], dic
     try:
         extras = generate(tmp)
         info = {**dict(identity), **extras, "generation_time_s": round(time.perf_counter() - t0, 2)}
-        (tmp / MANIFEST).write_text(json.dumps(info, indent=2, sort_keys=True))
+        io.write_json(tmp / MANIFEST, info, indent=2, sort_keys=True)
         if target.exists():
             old = target.with_name(f"{target.name}.old-{os.getpid()}")
-            os.replace(target, old)
-            os.replace(tmp, target)
+            io.replace(target, old)
+            io.replace(tmp, target)
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.replace(tmp, target)
+            io.replace(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

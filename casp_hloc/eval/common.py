@@ -5,14 +5,13 @@ All keypoints are in original-image pixels with pixel centres at integers (OpenC
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..utils import io
 from ..utils.image import to_gray_float
 
 
@@ -127,12 +126,8 @@ def method_summary(per_pair: list[dict], method, thresholds) -> dict:
 
 def write_result(json_path: Path, result: dict) -> Path:
     """Write an evaluation result as JSON atomically (NaN -> null)."""
-    json_path = Path(json_path)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = json_path.with_name(json_path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=lambda x: None if x != x else str(x)))
-    os.replace(tmp, json_path)
-    return json_path
+    return io.write_json(json_path, result, indent=2,
+                         default=lambda x: None if x != x else str(x))
 
 
 def result_table(result: dict, columns: list[tuple[str, str, str]]) -> str:

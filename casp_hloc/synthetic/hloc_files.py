@@ -6,12 +6,11 @@ all keypoints of the first image, -1 = unmatched), plus an optional pairs file.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-from ..utils import h5
+from ..utils import h5, io
 from .scene import Tracks, View
 
 
@@ -44,8 +43,5 @@ def write_tracks(tracks: Tracks, views: list[View], features: Path, matches: Pat
     else:
         names = [(views[i].name, views[j].name) for i, j in pairs]
     if pairs_file is not None:
-        pairs_file = Path(pairs_file)
-        tmp = pairs_file.with_name(pairs_file.name + ".tmp")
-        tmp.write_text("".join(f"{a} {b}\n" for a, b in names))
-        os.replace(tmp, pairs_file)
+        io.write_text(pairs_file, "".join(f"{a} {b}\n" for a, b in names))
     return names

@@ -16,10 +16,11 @@ names such as ``IMG_0731.JPG``, so there is no separate InLoc writer; lines star
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
+
+from . import io
 
 Pose = tuple[np.ndarray, np.ndarray]  # (qvec wxyz (4,), tvec (3,))
 
@@ -67,7 +68,8 @@ def write_poses(path: str | Path, poses: dict[str, Pose],
     """Write ``{name: (qvec wxyz, tvec)}`` (cam_from_world) as ``name qw qx qy qz tx ty tz``.
 
     Names are written as their basename unless ``prepend_camera_name`` (then
-    ``parent_folder/basename``). Atomic (tmp file + os.replace). Returns ``path``."""
+    ``parent_folder/basename``). Atomic and durable (:func:`casp_hloc.utils.io.write_text`).
+    Returns ``path``."""
     path = Path(path)
     lines = []
     seen: dict[str, str] = {}
@@ -86,11 +88,7 @@ def write_poses(path: str | Path, poses: dict[str, Pose],
         seen[out_name] = name
         q = q / np.linalg.norm(q)
         lines.append(" ".join([out_name] + [repr(float(v)) for v in (*q, *t)]))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(line + "\n" for line in lines))
-    os.replace(tmp, path)
-    return path
+    return io.write_text(path, "".join(line + "\n" for line in lines))
 
 
 def read_poses(path: str | Path) -> dict[str, Pose]:
