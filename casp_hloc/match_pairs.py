@@ -56,7 +56,7 @@ from .matchers import CasPMatcher
 from .utils import cpu, h5
 from .utils import io
 from .utils.cli import parse_args, run as run_cli_main
-from .utils.image import network_size, read_image
+from .utils.image import MIN_NETWORK_SIDE, fits_network, network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
 
@@ -272,8 +272,7 @@ def _read_features(paths: Sequence[Path], names: set[str]) -> dict[str, tuple]:
     for path in paths:
         with h5.open_h5(path) as f:
             for name in sorted(names - set(found)):
-                obj = f.get(name)
-                if isinstance(obj, h5py.Group) and h5.KEYPOINTS in obj:
+                if h5.has_keypoints(f, name):
                     found[name] = (h5.read_keypoints(f, name), h5.read_scores(f, name),
                                    h5.read_image_size(f, name))
     return found
@@ -355,8 +354,7 @@ def _check_outputs_agree(features: Path, matches: Path, pairs, done: set[int]) -
                          f"(features id {fid_m}, that file's: {fid_f}): {hint}")
     names = sorted({n for i in done for n in pairs[i]})
     with h5.open_h5(features) as ff:
-        lacking = [n for n in names if not (isinstance(ff.get(n), h5py.Group)
-                                            and h5.KEYPOINTS in ff[n])]
+        lacking = [n for n in names if not h5.has_keypoints(ff, n)]
     if lacking:
         raise ValueError(f"{matches} holds pairs of {len(lacking)} image(s) that have no keypoints "
                          f"in {features} (e.g. {', '.join(lacking[:5])}): {hint}")
@@ -526,13 +524,14 @@ def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref
     # Feed an image with keypoints first (CasP's lattice side), else keep the file order.
     records_order = [(b, a) if (b in has_kps and a not in has_kps) else (a, b) for a, b in todo]
     swapped = [o != p for o, p in zip(records_order, todo)]
-    net = {n: network_size(*sizes[n], matcher.conf["resize_max"], 32, matcher.conf["resize_force"])
-           for n in names}
+    net = {n: network_size(*sizes[n], matcher.conf["resize_max"],
+                           resize_force=matcher.conf["resize_force"]) for n in names}
     bad = [f"{n} ({sizes[n][0]}x{sizes[n][1]} -> {net[n][0]}x{net[n][1]})" for n in names
-           if min(net[n]) < 64 or max(net[n]) > matcher.model.max_side]
+           if not fits_network(net[n], matcher.model.max_side)]
     if bad:
         raise ValueError(f"{len(bad)} image(s) cannot be fed to CasP at resize_max="
-                         f"{matcher.conf['resize_max']} (each network side must be in [64, "
+                         f"{matcher.conf['resize_max']} (each network side must be in "
+                         f"[{MIN_NETWORK_SIDE}, "
                          f"{matcher.model.max_side}]): " + ", ".join(bad[:20]))
     batches = _make_batches(records_order, net, int(conf["batch_size"]))
 

@@ -12,24 +12,11 @@ import logging
 from pathlib import Path
 
 from .utils import h5
+from .utils.image import list_images
 from .utils.parsers import parse_image_list, write_pairs
 from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
-
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
-
-
-def list_images(image_dir: Path) -> list[str]:
-    """Sorted relative POSIX names of the image files below ``image_dir`` (recursive)."""
-    image_dir = Path(image_dir)
-    if not image_dir.is_dir():
-        raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
-    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
-                   if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
-    if not names:
-        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
-    return names
 
 
 def _collect(image_list, image_dir, features, what: str) -> list[str] | None:

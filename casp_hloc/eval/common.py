@@ -13,6 +13,7 @@ import numpy as np
 
 from ..utils import io
 from ..utils.image import to_gray_float
+from ..utils.pixels import original_to_resized
 
 
 def auc(errors, thresholds) -> list[float]:
@@ -55,7 +56,9 @@ class SiftMatcher:
             g = cv2.resize(g, (round(g.shape[1] * s), round(g.shape[0] * s)), interpolation=cv2.INTER_AREA)
         kps, desc = self.sift.detectAndCompute(g, None)
         pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        pts = (pts + 0.5) / s - 0.5  # back to original pixels (centres at integers)
+        # Back to original pixels: the detector's image is the original scaled by s, i.e. an
+        # "original" whose "resized" version is the image the points are wanted in.
+        pts = original_to_resized(pts, s)
         return pts, desc
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> dict:

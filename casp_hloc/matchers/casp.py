@@ -19,7 +19,8 @@ import torch
 
 from ..conf import merge, to_json
 from ..models.casp import CasP, casp_config
-from ..utils.image import network_size, resize_gray, to_gray_float
+from ..utils.image import (MIN_NETWORK_SIDE, NETWORK_FACTOR, fits_network, network_size,
+                           resize_gray, to_gray_float)
 from ..utils.pixels import resized_to_original
 from ..weights import infer_model_name, load_state_dict, resolve_weights, sha256sum
 
@@ -97,13 +98,14 @@ class CasPMatcher:
         """numpy image -> ((h, w) float32 network input, (sx, sy) original/resized scale)."""
         gray = to_gray_float(image)
         h, w = gray.shape
-        nw, nh = network_size(w, h, self.conf["resize_max"], 32, self.conf["resize_force"])
-        if min(nw, nh) < 64:
-            raise ValueError(f"{name} is too small for CasP: {w}x{h} becomes {nw}x{nh} at the "
-                             "network (each side must be >= 64 after flooring to a multiple of 32)")
-        if max(nw, nh) > self.model.max_side:
-            raise ValueError(f"{name} is too large for CasP: {w}x{h} -> {nw}x{nh}; the long side "
-                             f"must be <= {self.model.max_side} (set resize_max)")
+        nw, nh = network_size(w, h, self.conf["resize_max"], resize_force=self.conf["resize_force"])
+        if not fits_network((nw, nh), self.model.max_side):
+            if min(nw, nh) < MIN_NETWORK_SIDE:
+                raise ValueError(f"{name} is too small for CasP: {w}x{h} becomes {nw}x{nh} at the "
+                                 f"network (each side must be >= {MIN_NETWORK_SIDE} after flooring "
+                                 f"to a multiple of {NETWORK_FACTOR})")
+            raise ValueError(f"{name} is too large for CasP: {w}x{h} -> {nw}x{nh}; the long "
+                             f"side must be <= {self.model.max_side} (set resize_max)")
         return resize_gray(gray, (nw, nh)), np.array([w / nw, h / nh], np.float32)
 
     # ------------------------------------------------------------------ matching

@@ -25,11 +25,10 @@ import cv2
 import numpy as np
 import torch
 
-from ..utils.image import read_image, to_gray_float
+from ..utils.image import IMAGE_EXTENSIONS, read_image, to_gray_float
+from ..utils.pixels import colmap_to_hloc_matrix, scaling_matrix
 
 logger = logging.getLogger("casp_hloc")
-
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 
 homography_defaults = {
     "size": (256, 256),  # (W, H) of both network inputs, multiples of 32
@@ -286,8 +285,7 @@ class MegaDepthPairs(PairDataset):
         sx, sy = nw / img.shape[1], nh / img.shape[0]
         img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
         depth = cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
-        S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-        K = S @ K
+        K = scaling_matrix(sx, sy) @ K
         out_img = np.zeros((H, W), np.float32)
         out_dep = np.zeros((H, W), np.float32)
         out_img[:nh, :nw] = img[:H, :W]
@@ -366,7 +364,7 @@ class SyntheticScenePairs(PairDataset):
         if self.photometric_aug:
             rng = np.random.default_rng([self.seed, int(index)])
             img0, img1 = photometric(img0, rng, 0.1), photometric(img1, rng, 0.1)
-        to_hloc = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])
+        to_hloc = colmap_to_hloc_matrix()
         T = np.eye(4)
         T[:3, :3] = vb.R @ va.R.T
         T[:3, 3] = vb.t - T[:3, :3] @ va.t

@@ -27,8 +27,6 @@ from typing import Iterator, Mapping
 import h5py
 import numpy as np
 
-PathOrFile = "str | Path | h5py.File"
-
 KEYPOINTS = "keypoints"
 SCORES = "scores"
 IMAGE_SIZE = "image_size"
@@ -176,6 +174,7 @@ def write_features(path, name: str, keypoints: np.ndarray, scores: np.ndarray,
 
 
 def has_keypoints(path, name: str) -> bool:
+    """Whether ``path`` (a path or an open file) holds a group ``name`` with keypoints."""
     with open_h5(path) as hfile:
         obj = hfile.get(name)
         return isinstance(obj, h5py.Group) and KEYPOINTS in obj

@@ -1,10 +1,35 @@
-"""Image reading and network-size bookkeeping (pixel centres at integers, see utils.pixels)."""
+"""Image rules: which files are images, how they are decoded, and the network input size.
+
+Pixel centres are at integer coordinates (see :mod:`casp_hloc.utils.pixels`).
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+NETWORK_FACTOR = 32  # each network input side is a multiple of this
+MIN_NETWORK_SIDE = 64  # smallest network input side CasP accepts
+
+
+def is_image_file(path: str | Path) -> bool:
+    """Whether ``path`` names an image by its extension (case-insensitive)."""
+    return Path(path).suffix.lower() in IMAGE_EXTENSIONS
+
+
+def list_images(image_dir: str | Path) -> list[str]:
+    """Sorted relative POSIX names of the image files below ``image_dir`` (recursive)."""
+    image_dir = Path(image_dir)
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
+    names = sorted(p.relative_to(image_dir).as_posix() for p in image_dir.rglob("*")
+                   if p.is_file() and is_image_file(p))
+    if not names:
+        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found in {image_dir}")
+    return names
 
 
 def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
@@ -84,7 +109,7 @@ def to_gray_float(image: np.ndarray) -> np.ndarray:
     return image
 
 
-def network_size(width: int, height: int, resize_max: int | None, factor: int = 32,
+def network_size(width: int, height: int, resize_max: int | None, factor: int = NETWORK_FACTOR,
                  resize_force: bool = False) -> tuple[int, int]:
     """Size (W, H) fed to the network: long side scaled to ``resize_max`` (only down unless
     ``resize_force``), then each side floored to a multiple of ``factor`` (official rule)."""
@@ -94,6 +119,12 @@ def network_size(width: int, height: int, resize_max: int | None, factor: int = 
     new_w = int(round(width * k)) // factor * factor
     new_h = int(round(height * k)) // factor * factor
     return new_w, new_h
+
+
+def fits_network(size: tuple[int, int], max_side: int) -> bool:
+    """Whether a network input of ``size`` (W, H) has every side in
+    [``MIN_NETWORK_SIDE``, ``max_side``]."""
+    return min(size) >= MIN_NETWORK_SIDE and max(size) <= max_side
 
 
 def resize_gray(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

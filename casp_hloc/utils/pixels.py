@@ -33,3 +33,15 @@ def resized_to_original(xy, scale):
 def original_to_resized(xy, scale):
     """Inverse of :func:`resized_to_original`."""
     return (xy + 0.5) / scale - 0.5
+
+
+def scaling_matrix(sx: float, sy: float) -> np.ndarray:
+    """(3, 3) float64 homography of a resize by (sx, sy) = (W_new / W_old, H_new / H_old) about
+    the pixel corner: ``x_new = (x_old + 0.5) * sx - 0.5`` (hloc convention on both sides)."""
+    return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+
+
+def colmap_to_hloc_matrix() -> np.ndarray:
+    """(3, 3) float64 homography of :func:`colmap_to_hloc` (e.g. ``colmap_to_hloc_matrix() @ K``
+    turns COLMAP-convention intrinsics into hloc-convention ones)."""
+    return np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])

@@ -1,0 +1,43 @@
+"""utils.image: which files are images (one set for every step), network input size rule."""
+import numpy as np
+import pytest
+
+from casp_hloc.train import data as train_data
+from casp_hloc.utils import pixels
+from casp_hloc.utils.image import (IMAGE_EXTENSIONS, MIN_NETWORK_SIDE, fits_network, is_image_file,
+                                   list_images, network_size)
+
+
+def test_list_images_recursive_sorted_case_insensitive(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "dir.jpg").mkdir()  # a folder named like an image is not an image
+    for name in ["b.PGM", "a.png", "sub/c.JPG", "notes.txt", "d.webp"]:
+        (tmp_path / name).write_bytes(b"x")
+    assert list_images(tmp_path) == ["a.png", "b.PGM", "d.webp", "sub/c.JPG"]
+    assert is_image_file("x.TIFF") and not is_image_file("x.txt") and not is_image_file("jpg")
+
+
+def test_training_discovers_the_same_image_files(tmp_path):
+    for ext in IMAGE_EXTENSIONS + (".txt",):
+        (tmp_path / f"im{ext}").write_bytes(b"x")
+    found = {p.name for p in train_data._list_images(tmp_path)}
+    assert found == set(list_images(tmp_path))
+    assert "im.pgm" in found and "im.txt" not in found
+
+
+def test_fits_network_bounds():
+    assert fits_network((MIN_NETWORK_SIDE, 640), 640)
+    assert not fits_network((MIN_NETWORK_SIDE - 32, 640), 640)
+    assert not fits_network((64, 672), 640)
+    assert network_size(1000, 500, 640) == (640, 320)
+    assert network_size(100, 70, None) == (96, 64)
+
+
+@pytest.mark.parametrize("sx,sy", [(0.5, 0.25), (1.0, 1.0), (640 / 1003, 480 / 751)])
+def test_scaling_matrix_is_the_resize_rule(sx, sy):
+    xy = np.array([[0.0, 0.0], [-0.5, -0.5], [10.25, 3.5]])
+    h = pixels.scaling_matrix(sx, sy) @ np.c_[xy, np.ones(len(xy))].T
+    np.testing.assert_allclose(h[:2].T, pixels.original_to_resized(xy, 1 / np.array([sx, sy])),
+                               atol=1e-12)
+    k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    np.testing.assert_array_equal((pixels.colmap_to_hloc_matrix() @ k)[:2, 2], [319.5, 239.5])
