@@ -27,6 +27,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the synthetic semi-dense generator lives with the tests
+sys.path.insert(0, str(REPO / "benchmarks"))  # hloc_merge, when run from elsewhere
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
 
@@ -38,6 +39,7 @@ def machine() -> str:
 # --------------------------------------------------------------------------- precision
 def bench_precision(args):
     from casp_hloc import merge_keypoints as mk
+    from hloc_merge import hloc_merge_fn
     from semidense_synth import make_scene, pair_matches, transfer
 
     rows = []
@@ -53,8 +55,9 @@ def bench_precision(args):
                               ("casp_hloc cell 2, 8192", {"conf": {"cell_size": 2,
                                                                    "max_error": 2.0},
                                                           "max_kps": 8192}),
-                              ("hloc 8px/2px, 8192", {"method": "hloc", "max_kps": 8192}),
-                              ("hloc 8px/2px, no cap", {"method": "hloc"})]:
+                              ("hloc 8px/2px, 8192", {"merge_image_fn": hloc_merge_fn(),
+                                                      "max_kps": 8192}),
+                              ("hloc 8px/2px, no cap", {"merge_image_fn": hloc_merge_fn()})]:
             kps, mt = {}, {}
             t0 = time.time()
             mk.merge(recs, lambda p, s: (raw[p][s], raw[p][2]), scales,

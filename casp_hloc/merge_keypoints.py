@@ -4,8 +4,8 @@ All coordinates are in original-image pixels, hloc convention (pixel centres at 
 laid out in the network-input (resized) pixels of each image, converted with
 ``casp_hloc.utils.pixels`` (``x_orig = (x_net + 0.5) * scale - 0.5``).
 
-How it works (and why it beats hloc's ``match_dense`` aggregation)
-------------------------------------------------------------------
+How it works
+------------
 CasP refines only the points of its *second* input image. The points of the *first* input lie on the
 1-px lattice of that image's network input (``8k + bias``, the same lattice in every pair the image
 takes part in), so they are exactly repeatable across pairs, while second-image points are
@@ -229,13 +229,12 @@ class IdsStore:
         self.close()
 
 
-def _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw: bool, method: str):
+def _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw: bool, merge_image_fn):
     """Keypoints for observations that no existing keypoint takes: (K, 2), (K,), ids (N,)."""
     if raw:
         return raw_keypoints(xy, w, max_kps)
-    if method == "hloc":
-        kpts, ids = merge_image_hloc_style(xy, w, conf.get("hloc_cell_size", 8),
-                                           conf.get("hloc_max_error", 2), max_kps)
+    if merge_image_fn is not None:
+        kpts, ids = merge_image_fn(xy, w, max_kps)
         return kpts, np.ones(len(kpts), np.float32), ids
     return merge_image(xy, w, lattice, scale, conf, max_kps)
 
@@ -259,7 +258,9 @@ def merge(pairs: Sequence[PairRecord],
           fixed: Mapping[str, np.ndarray] | None = None,
           extend: Mapping[str, tuple[np.ndarray, np.ndarray | None]] | None = None,
           images: Iterable[str] | None = None, tmp_dir: Path | None = None,
-          progress: bool = True, method: str = "casp") -> dict:
+          progress: bool = True,
+          merge_image_fn: Callable[[np.ndarray, np.ndarray, int | None],
+                                   tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
     """Streaming merge of all pairs (see the module docstring).
 
     Args:
@@ -280,14 +281,13 @@ def merge(pairs: Sequence[PairRecord],
             existing ones, which keep their positions, order and indices. With ``max_kps`` the
             total is capped (existing keypoints always stay).
         images: order in which images are processed (default: sorted names).
-        method: "casp" (this module's merge) or "hloc" (the quantising baseline, for comparisons;
-            ``conf`` then needs ``hloc_cell_size`` / ``hloc_max_error`` or uses 8 / 2 px).
+        merge_image_fn: ``(xy (N, 2), weights (N,), max_kps) -> (keypoints (K, 2), ids (N,))``
+            used instead of :func:`merge_image` for the images that are merged (comparison
+            baselines, e.g. ``benchmarks/hloc_merge.py``); ``None`` = this module's merge.
     Returns:
         statistics: number of keypoints per image and of matches.
     """
     conf = {**default_conf, **(conf or {})}
-    if method not in ("casp", "hloc"):
-        raise ValueError(f"Unknown merge method {method!r}; use 'casp' or 'hloc'")
     occurrences: dict[str, list[tuple[int, int]]] = {}
     for p, rec in enumerate(pairs):
         occurrences.setdefault(rec.name0, []).append((p, 0))
@@ -320,7 +320,7 @@ def merge(pairs: Sequence[PairRecord],
                 rest = np.flatnonzero(ids < 0)
                 cap = None if max_kps is None else max(0, max_kps - len(base))
                 new, new_scores, new_ids = _new_keypoints(
-                    xy[rest], w[rest], lattice[rest], scale, conf, cap, raw, method)
+                    xy[rest], w[rest], lattice[rest], scale, conf, cap, raw, merge_image_fn)
                 ids[rest] = np.where(new_ids >= 0, new_ids + len(base), -1)
                 if base_scores is None:
                     base_scores = np.ones(len(base), np.float32)
@@ -329,7 +329,7 @@ def merge(pairs: Sequence[PairRecord],
                              if len(new) else base_scores)
             else:
                 kpts, kp_scores, ids = _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw,
-                                                      method)
+                                                      merge_image_fn)
             write_features(name, kpts, kp_scores)
             num_kps[name] = len(kpts)
             start = 0
@@ -348,39 +348,3 @@ def merge(pairs: Sequence[PairRecord],
             stats["matches"] += int((matches0 >= 0).sum())
             write_matches(a, b, matches0, scores0)
     return stats
-
-
-# ----------------------------------------------------------------------------- hloc baseline
-def hloc_quantize(xy: np.ndarray, step: float) -> np.ndarray:
-    """hloc match_dense's snapping: nearest multiple of ``step`` in COLMAP convention, back."""
-    return np.round(np.round((np.asarray(xy, np.float64) + 0.5) / step) * step - 0.5, 2)
-
-
-def merge_image_hloc_style(xy: np.ndarray, weights: np.ndarray, cell_size: float = 8,
-                           max_error: float = 2, max_kps: int | None = None):
-    """Baseline for comparisons only: hloc's cell (``max(cell_size, max_error)``) / bin
-    (``int(max_error)``) aggregation, keypoint = centre of the heaviest bin of its cell; with
-    ``max_kps`` the top-k bins by weight are kept and every observation is re-assigned to its
-    nearest keypoint within ``max_error`` (hloc's mapping mode). Returns keypoints (K, 2) and
-    per-observation ids (N,), like :func:`merge_image`."""
-    xy = np.asarray(xy, np.float64)
-    if len(xy) == 0:
-        return np.zeros((0, 2), np.float32), _EMPTY_IDS
-    cells = hloc_quantize(xy, max(cell_size, max_error))
-    bins = hloc_quantize(xy, int(max_error))
-    _, cell_inv = np.unique(cells, axis=0, return_inverse=True)
-    cell_inv = cell_inv.reshape(-1)
-    bin_keys, bin_inv = np.unique(np.concatenate([cell_inv[:, None], bins], 1), axis=0,
-                                  return_inverse=True)
-    bin_inv = bin_inv.reshape(-1)
-    bin_w = np.bincount(bin_inv, np.asarray(weights, np.float64))
-    # heaviest bin per cell (first in key order on ties)
-    order = np.lexsort((np.arange(len(bin_keys)), -bin_w, bin_keys[:, 0]))
-    cell_of_bin = bin_keys[order, 0].astype(np.int64)
-    first = np.flatnonzero(np.r_[True, cell_of_bin[1:] != cell_of_bin[:-1]])
-    keypoints = bin_keys[order[first], 1:3].astype(np.float32)
-    if max_kps is None:
-        return keypoints, cell_inv.astype(np.int32)
-    top = np.argsort(-bin_w[order[first]], kind="stable")[:max_kps]
-    keypoints = keypoints[top]
-    return keypoints, snap_to_fixed(xy, keypoints, max_error)

@@ -1,8 +1,14 @@
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from casp_hloc import merge_keypoints as mk
 from semidense_synth import make_scene, pair_matches, transfer
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from hloc_merge import hloc_merge_fn  # noqa: E402  (a benchmark baseline)
 
 
 def run_merge(raw, pairs, scales, **kwargs):
@@ -46,7 +52,8 @@ def test_precision_beats_hloc_quantisation():
     kps, _, matches, stats = run_merge(raw, pairs, scales, conf={"cell_size": 1})
     ours = transfer_errors(scene, names, idx, kps, matches)
     # the same matches through hloc's 8 px cells / 2 px bins (mapping mode: cap + re-assignment)
-    hkps, _, hmatches, _ = run_merge(raw, pairs, scales, method="hloc", max_kps=8192)
+    hkps, _, hmatches, _ = run_merge(raw, pairs, scales, merge_image_fn=hloc_merge_fn(),
+                                     max_kps=8192)
     hloc = transfer_errors(scene, names, idx, hkps, hmatches)
     assert stats["matches"] == len(ours) > 0.95 * n_raw  # almost every raw match survives
     assert np.mean(ours) < 0.3 and np.percentile(ours, 90) < 0.3
@@ -197,8 +204,13 @@ def test_image_order_does_not_change_results_and_empty_pairs():
         np.testing.assert_array_equal(a[2][key][0], b[2][key][0])
     m, _ = a[2][(pairs[1][0], pairs[1][1])]
     assert (m == -1).all() and len(m) == len(a[0][pairs[1][0]])
-    with pytest.raises(ValueError, match="method"):
-        run_merge(raw, pairs, scales, method="nope")
+    # a replacement merge (comparison baselines) decides every merged image's keypoints
+    def one_keypoint(xy, w, max_kps):
+        return np.zeros((1, 2), np.float32), np.zeros(len(xy), np.int32)
+
+    c = run_merge(raw, pairs, scales, merge_image_fn=one_keypoint)
+    assert all(len(k) == 1 for k in c[0].values())
+    assert all((m == 0).all() for key, (m, _) in c[2].items() if key != pairs[1][:2])
 
 
 def test_extend_keeps_existing_keypoints_and_appends_new_ones():
