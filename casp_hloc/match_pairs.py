@@ -1,7 +1,7 @@
 """Match the pairs of a pairs file with CasP and write hloc features + matches files.
 
-    python -m casp_hloc.match_pairs --images IMAGES --pairs pairs.txt --export_dir outputs/
-    torchrun --nproc_per_node=4 -m casp_hloc.match_pairs --images ... (see pipelines/DISTRIBUTED.md)
+    python -m casp_hloc.match_pairs --image_dir IMAGES --pairs pairs.txt --export_dir outputs/
+    torchrun --nproc_per_node=4 -m casp_hloc.match_pairs --image_dir ... (see pipelines/DISTRIBUTED.md)
 
 Outputs (hloc-compatible, see :mod:`casp_hloc.utils.h5`): ``feats_<output>.h5`` (per image
 ``keypoints`` (K, 2) float32 in original pixels with pixel centres at integers, ``scores``,
@@ -55,7 +55,7 @@ from .conf import fingerprint, merge, parse_overrides
 from .matchers import CasPMatcher
 from .utils import cpu, h5
 from .utils import io
-from .utils.cli import parse_args, run as run_cli_main
+from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
 from .utils.image import MIN_NETWORK_SIDE, fits_network, network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
@@ -731,8 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="key=value arguments (anywhere on the command line) override conf entries, e.g. "
                "model.threshold=0.3 merge.cell_size=2 batch_size=8. --verbose: tracebacks on "
                "errors.")
-    parser.add_argument("--images", dest="image_dir", type=Path, required=True,
-                        help="image root; pair names are relative to it")
+    parser.add_argument("--image_dir", "--images", type=Path, required=True,
+                        action=DeprecatedAliases,
+                        help="image root; pair names are relative to it (--images: deprecated)")
     parser.add_argument("--pairs", type=Path, required=True, help="pairs file")
     parser.add_argument("--export_dir", type=Path, help="output folder for default-named files")
     parser.add_argument("--conf", default=DEFAULT_CONF, choices=list(confs),

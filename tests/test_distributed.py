@@ -22,7 +22,7 @@ def single(tmp_path_factory):
     # one process, one thread like each rank below (CPU float reductions depend on the number
     # of threads, so "identical" compares runs with equal threads per process)
     proc = subprocess.run(
-        [sys.executable, "-m", "casp_hloc.match_pairs", "--images", str(root / "images"),
+        [sys.executable, "-m", "casp_hloc.match_pairs", "--image_dir", str(root / "images"),
          "--pairs", str(pairs), "--export_dir", str(root / "single"), "--weights", "random",
          *OVERRIDES, "num_workers=0"], capture_output=True, text=True,
         env={**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"})
@@ -36,7 +36,7 @@ def single(tmp_path_factory):
 
 def torchrun(root, pairs, out, *extra):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "casp_hloc.match_pairs", "--images", str(root / "images"), "--pairs", str(pairs),
+           "-m", "casp_hloc.match_pairs", "--image_dir", str(root / "images"), "--pairs", str(pairs),
            "--export_dir", str(out), "--weights", "random", *OVERRIDES, "num_workers=0", *extra]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

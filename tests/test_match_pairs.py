@@ -114,7 +114,7 @@ def _run_cli(args, **kwargs):
 def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
     root, pairs, feats, matches = scene
     out = tmp_path / "out"
-    args = ["--images", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
+    args = ["--image_dir", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
             "--weights", "random", *OVERRIDES, "num_workers=0",
             "num_threads=2"]  # as the reference run (see the scene fixture)
     proc = _run_cli(args)
@@ -190,8 +190,9 @@ def test_cli_help():
     proc = _run_cli(["--help"])
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0
-    for flag in ["--images", "--pairs", "--export_dir", "--conf", "--weights", "--features",
-                 "--matches", "--features_ref", "--max_kps", "--overwrite", "casp_aachen"]:
+    for flag in ["--image_dir", "--images", "--pairs", "--export_dir", "--conf", "--weights",
+                 "--features", "--matches", "--features_ref", "--max_kps", "--overwrite",
+                 "casp_aachen"]:
         assert flag in out
 
 

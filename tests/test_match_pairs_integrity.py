@@ -82,7 +82,7 @@ def test_kill9_during_extension_then_resume_is_identical(extended, tmp_path):
     shutil.copy(m1_saved, out / m1_saved.name)
     (tmp_path / "p2.txt").write_text("b.jpg sub/c.png\na.jpg sub/c.png\nb.jpg a.jpg\n")
     pairs = tmp_path / "p2.txt"  # one new pair, two done by P1 (other file): all matched anew
-    args = ["--images", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
+    args = ["--image_dir", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
             "--weights", "random", *OVERRIDES, "num_workers=0"]
     proc = _run_cli(args)
     part = out / "matches-casp_sfm_p2.h5.raw" / "part-00000.bin"
@@ -121,7 +121,7 @@ def test_second_run_on_the_same_outputs_is_refused(tmp_path):
     (tmp_path / "p1.txt").write_text(P1)
     (tmp_path / "p2.txt").write_text(P2)
     out = tmp_path / "out"
-    args = ["--images", str(tmp_path / "images"), "--pairs", str(tmp_path / "p1.txt"),
+    args = ["--image_dir", str(tmp_path / "images"), "--pairs", str(tmp_path / "p1.txt"),
             "--export_dir", str(out), "--weights", "random", *OVERRIDES, "num_workers=0"]
     proc = _run_cli(args)
     try:
@@ -281,7 +281,7 @@ def test_workers_die_with_the_main_process(tmp_path, sig):
     write_images(tmp_path / "images")
     (tmp_path / "pairs.txt").write_text(P1 + P2)
     out = tmp_path / "out"
-    args = ["--images", str(tmp_path / "images"), "--pairs", str(tmp_path / "pairs.txt"),
+    args = ["--image_dir", str(tmp_path / "images"), "--pairs", str(tmp_path / "pairs.txt"),
             "--export_dir", str(out), "--weights", "random", *OVERRIDES, "num_workers=2"]
     proc = _run_cli(args)
     part = out / "matches-casp_sfm_pairs.h5.raw" / "part-00000.bin"
@@ -349,7 +349,7 @@ def test_real_enospc_during_the_merge_is_one_clear_error(tmp_path):
                 "from casp_hloc.utils import cli; from casp_hloc import match_pairs; "
                 "cli.run(match_pairs._cli_main, sys.argv[1:])")
         env = {**os.environ, "PYTHONPATH": str(REPO)}
-        proc = subprocess.run([sys.executable, "-c", code, "--images", str(images), "--pairs",
+        proc = subprocess.run([sys.executable, "-c", code, "--image_dir", str(images), "--pairs",
                                str(pairs), "--export_dir", str(out), "--weights", "random",
                                *OVERRIDES, "num_workers=0", "keep_raw=True"],
                               capture_output=True, text=True, env=env, timeout=300)
@@ -412,7 +412,7 @@ def test_no_ids_spill_file_is_left_behind(tmp_path, monkeypatch):
 
 
 def test_cli_error_is_one_line_and_verbose_shows_traceback(tmp_path):
-    args = ["--images", str(tmp_path / "nowhere"), "--pairs", str(tmp_path / "p.txt"),
+    args = ["--image_dir", str(tmp_path / "nowhere"), "--pairs", str(tmp_path / "p.txt"),
             "--export_dir", str(tmp_path / "o")]
     proc = _run_cli(args)
     out, _ = proc.communicate(timeout=120)
@@ -437,13 +437,13 @@ def test_every_cli_uses_the_shared_error_handling():
 def test_overrides_anywhere_on_the_command_line(monkeypatch):
     seen = {}
     monkeypatch.setattr(match_pairs, "main", lambda conf, **kw: seen.update(conf=conf, **kw))
-    match_pairs.cli(["model.threshold=0.3", "--images", "im", "--features_ref", "a.h5", "b.h5",
+    match_pairs.cli(["model.threshold=0.3", "--image_dir", "im", "--features_ref", "a.h5", "b.h5",
                      "batch_size=2", "--pairs", "p.txt", "merge.cell_size=2"])
     assert seen["conf"]["model"]["threshold"] == 0.3 and seen["conf"]["batch_size"] == 2
     assert seen["conf"]["merge"]["cell_size"] == 2
     assert seen["features_ref"] == [Path("a.h5"), Path("b.h5")]
     assert seen["image_dir"] == Path("im") and seen["pairs"] == Path("p.txt")
-    args = cli.parse_args(match_pairs.build_parser(), ["--images", "i", "--pairs", "p",
+    args = cli.parse_args(match_pairs.build_parser(), ["--image_dir", "i", "--pairs", "p",
                                                        "x=1", "--verbose"])
     assert args.overrides == ["x=1"] and not hasattr(args, "verbose")
 

@@ -3,6 +3,8 @@
 * :func:`parse_args`: ``key.sub=value`` overrides (a positional ``overrides`` argument) may stand
   anywhere on the command line, before, between or after the flags; ``--verbose`` is accepted by
   every command.
+* :class:`DeprecatedAliases`: a flag's first option string is its name, the others are old
+  spellings still accepted with a deprecation warning.
 * :func:`run`: an error ends the command with one line ``error: <message>`` on stderr and exit
   status 1 (the traceback too with ``--verbose``); SIGTERM ends it like Ctrl-C, so that ``finally``
   blocks run (locks are released, worker processes are stopped).
@@ -10,6 +12,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import re
 import signal
 import sys
@@ -17,6 +20,18 @@ import traceback
 from typing import Any, Callable, Sequence
 
 VERBOSE = "--verbose"
+logger = logging.getLogger("casp_hloc")
+
+
+class DeprecatedAliases(argparse.Action):
+    """Store the value; warn when the flag was given by one of its old spellings (every option
+    string after the first), e.g. ``add_argument("--image_dir", "--images",
+    action=DeprecatedAliases)``."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if option_string is not None and option_string != self.option_strings[0]:
+            logger.warning("%s is deprecated; use %s", option_string, self.option_strings[0])
+        setattr(namespace, self.dest, values)
 
 
 _OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*=")
