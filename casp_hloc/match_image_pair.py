@@ -21,7 +21,7 @@ logger = logging.getLogger("casp_hloc")
 
 
 def demo_pair(seed: int = 0, width: int = 640, height: int = 480) -> tuple[np.ndarray, np.ndarray]:
-    """Two views of the project's synthetic textured scene (rendered, no files needed)."""
+    """Two rendered views of :mod:`casp_hloc.synthetic`'s textured scene (no files needed)."""
     from .synthetic import look_at, intrinsics, make_scene
 
     scene = make_scene(seed)

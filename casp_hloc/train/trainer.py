@@ -39,7 +39,7 @@ default_conf = {
                            # (rendered at the homography size, real parallax and occlusion)
     "pairs_per_photo": 1000,  # virtual dataset length = photos * this (homography)
     "batch_size": 1,
-    "lr": 3e-4,  # batch 1: 1e-3 was measured to diverge in the first 100 steps
+    "lr": 3e-4,  # for batch 1 (larger rates diverge early at this batch size)
     "min_lr_ratio": 0.05,
     "warmup_steps": 200,
     "max_steps": 20000,  # also the cosine horizon

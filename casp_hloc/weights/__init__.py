@@ -2,7 +2,7 @@
 
 ``resolve_weights(spec)`` accepts an explicit file path, or a name from :data:`WEIGHTS`, looked
 up (in this order) in ``$CASP_HLOC_WEIGHTS``, ``~/.cache/casp_hloc`` and the package's own
-``casp_hloc/weights/`` folder (where the project's trained weights ship). Nothing is downloaded:
+``casp_hloc/weights/`` folder (where the trained weights ship). Nothing is downloaded:
 a missing file raises an error that says where the weights come from and how to point at them.
 """
 from __future__ import annotations

@@ -3,7 +3,7 @@ for Guidance (Chen et al., ICCV 2025) — a re-implementation of the official in
 
 Loads official checkpoints unchanged (same state_dict keys and shapes; one leading ``net.`` is
 stripped) and reproduces the official float32 forward. Differences from the paper follow the
-official code (see casp-architecture.md section 12): positional encoding (additive at 1/8 + RoPE),
+official code: positional encoding (additive at 1/8 + RoPE),
 sigmoid before clustering, 1/16 similarity divided by C8, partial softmax with temperature 0.1,
 border removal, homography regressed at the identity flow, only image 1 refined to sub-pixel.
 

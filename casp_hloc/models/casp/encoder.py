@@ -4,9 +4,9 @@
 * :class:`HighLevelEncoder` — two stride-2 convolutions, each followed by self context-cluster
   blocks (Self-CoC), giving channel-last maps at 1/16 and 1/32.
 
-Deviation from the paper (the official code wins, see casp-architecture.md section 12): the sigmoid
-is applied to ``alpha * cos + beta`` before clustering, so aggregation and dispatch both use the
-sigmoid similarity; anchors are adaptive-max-pooled points and values.
+Deviation from the paper, as in the official code: the sigmoid is applied to
+``alpha * cos + beta`` before clustering, so aggregation and dispatch both use the sigmoid
+similarity; anchors are adaptive-max-pooled points and values.
 """
 from __future__ import annotations
 
