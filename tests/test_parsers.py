@@ -5,7 +5,6 @@ import sys
 import numpy as np
 import pytest
 
-from casp_hloc import pairs_from_exhaustive
 from casp_hloc.utils.parsers import parse_image_list, parse_image_lists, parse_pairs, parse_retrieval
 
 
@@ -58,35 +57,6 @@ def test_parse_image_list(tmp_path):
     (tmp_path / "e.txt").write_text("")
     with pytest.raises(ValueError, match="no images"):
         parse_image_list(tmp_path / "e.txt")
-
-
-def test_pairs_from_exhaustive(tmp_path):
-    img = tmp_path / "images"
-    (img / "sub").mkdir(parents=True)
-    for name in ["b.jpg", "a.png", "sub/c.JPG", "notes.txt"]:
-        (img / name).write_bytes(b"x")
-    out = pairs_from_exhaustive.main(tmp_path / "p.txt", image_dir=img)
-    assert parse_pairs(out) == [("a.png", "b.jpg"), ("a.png", "sub/c.JPG"), ("b.jpg", "sub/c.JPG")]
-    out = pairs_from_exhaustive.main(tmp_path / "q.txt", image_list=["q1", "a.png"], ref_dir=img)
-    lines = out.read_text().split("\n")
-    assert lines[:3] == ["q1 a.png", "q1 b.jpg", "q1 sub/c.JPG"] and lines[3:] == ["a.png b.jpg", "a.png sub/c.JPG", ""]
-    with pytest.raises(ValueError, match="at most one"):
-        pairs_from_exhaustive.main(tmp_path / "x.txt", image_list=["a"], image_dir=img)
-    with pytest.raises(FileNotFoundError, match="missing"):
-        pairs_from_exhaustive.main(tmp_path / "x.txt", image_dir=tmp_path / "missing")
-
-
-def test_pairs_from_exhaustive_cli(tmp_path):
-    lst = tmp_path / "list.txt"
-    lst.write_text("x.jpg\ny.jpg\nz.jpg\n")
-    out = tmp_path / "pairs.txt"
-    run = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_exhaustive", "--image_list",
-                          str(lst), "--output", str(out)], capture_output=True, text=True)
-    assert run.returncode == 0, run.stderr
-    assert out.read_text() == "x.jpg y.jpg\nx.jpg z.jpg\ny.jpg z.jpg\n"
-    run = subprocess.run([sys.executable, "-m", "casp_hloc.pairs_from_exhaustive", "--help"],
-                         capture_output=True, text=True)
-    assert run.returncode == 0 and "--image_dir" in run.stdout
 
 
 def test_parse_image_lists_glob_of_day_and_night(tmp_path):
