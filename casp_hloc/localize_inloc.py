@@ -53,6 +53,7 @@ from .utils import h5
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
+from .utils.pixels import resized_to_original
 from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
 
 logger = logging.getLogger("casp_hloc")
@@ -83,7 +84,7 @@ def lift_keypoints(xyz: np.ndarray, keypoints: np.ndarray, image_size: tuple[int
     h, w = xyz.shape[:2]
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     if image_size is not None and tuple(image_size) != (w, h):
-        kp = (kp + 0.5) * np.array([w / image_size[0], h / image_size[1]]) - 0.5
+        kp = resized_to_original(kp, np.array([w / image_size[0], h / image_size[1]]))  # to scan px
     x = np.clip(kp[:, 0], 0, w - 1)
     y = np.clip(kp[:, 1], 0, h - 1)
     x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
@@ -115,7 +116,7 @@ def lift_matches(dataset_dir: Path, retrieval: dict[str, list[str]], ff, fm,
     retrieved it (netvlad40: 14,240 pairs but ~2,000 cutouts of 46 MB each)."""
     by_cutout: dict[str, list[str]] = {}
     for q, retrieved in retrieval.items():
-        if q in ff and h5.KEYPOINTS in ff[q]:
+        if h5.has_keypoints(ff, q):
             for r in retrieved:
                 by_cutout.setdefault(r, []).append(q)
     kp_query: dict[str, np.ndarray] = {}
@@ -265,7 +266,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
             pairs = [lifted.pop((q, r), {"skipped": "query has no keypoints"}) for r in retrieved]
-            if not (q in ff and h5.KEYPOINTS in ff[q]):
+            if not h5.has_keypoints(ff, q):
                 status = "no_matches"
                 log["error"] = f"query has no keypoints in {features}"
             else:

@@ -234,7 +234,7 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
                          "covisibility_clustering": conf["covisibility_clustering"]}
             if not db_ids:
                 status = "no_retrieval"
-            elif not (qname in ff and h5.KEYPOINTS in ff[qname]):
+            elif not h5.has_keypoints(ff, qname):
                 status = "no_matches"
                 log["error"] = f"query has no keypoints in {features}"
             else:

@@ -13,7 +13,7 @@ Steps: (1) check every image exists and decodes (all problems listed before any 
 by DataLoader workers while the model runs, raw results appended to a crash-safe store next to
 the matches file (``<matches>.raw/``) and fsync'ed per batch, so a rerun skips finished batches;
 (3) merge the raw matches into per-image keypoints (:mod:`casp_hloc.merge_keypoints`) into
-temporary files that replace the outputs with ``os.replace`` only when complete.
+temporary files that replace the outputs (:func:`casp_hloc.utils.io.replace`) only when complete.
 
 One run owns an output set (features + matches file) from its first read of existing outputs to
 its final rename: ``<output>.lock`` files (``flock``) refuse a second run at once. Existing

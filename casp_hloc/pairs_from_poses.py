@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from . import colmap
+from .utils import io
 from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -82,12 +82,7 @@ def main(model: Path, output: Path, num_matched: int, max_angle: float = 45.0,
                 counts["images_with_few_neighbours"],
                 f", completed with {counts['pairs_beyond_max_angle']} nearer pairs beyond the "
                 "angle" if counts["pairs_beyond_max_angle"] else "")
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    tmp = output.with_name(output.name + ".tmp")
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    os.replace(tmp, output)
-    return output
+    return io.write_text(output, "".join(f"{a} {b}\n" for a, b in pairs))
 
 
 def build_parser() -> argparse.ArgumentParser:

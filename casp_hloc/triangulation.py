@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import shutil
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ import numpy as np
 
 from . import colmap
 from .conf import merge, parse_overrides, to_json
-from .utils import h5
+from .utils import h5, io
 from .utils.parsers import parse_pairs, write_pairs
 from .utils.cli import parse_args, run as run_cli_main
 
@@ -68,7 +67,7 @@ def iter_keypoints(features: Path, names: list[str], allow_missing: bool = True
     missing = []
     with h5.open_h5(features) as fh:
         for name in names:
-            if name in fh and h5.KEYPOINTS in fh[name]:
+            if h5.has_keypoints(fh, name):
                 yield name, h5.read_keypoints(fh, name)
             else:
                 missing.append(name)
@@ -138,11 +137,12 @@ def import_features_and_matches(database: Path, name_to_id: dict[str, int], feat
 
 
 def move_model(src: Path, dst: Path) -> None:
-    """Move the model files of ``src`` into ``dst`` (each file atomically replaced)."""
+    """Move the model files of ``src`` into ``dst`` (each file made durable, then atomically
+    replaced)."""
     dst.mkdir(parents=True, exist_ok=True)
     for f in MODEL_FILES:
         if (src / f).exists():
-            os.replace(src / f, dst / f)
+            io.publish(src / f, dst / f)
 
 
 def _check_resume(record: Path, conf: dict, inputs: dict, overwrite: bool) -> dict | None:
@@ -248,9 +248,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                 stats["num_observations"], stats["mean_track_length"],
                 stats["mean_reprojection_error"])
     out = {"conf": json.loads(to_json(conf)), "inputs": inputs, "stats": stats}
-    tmp_rec = record.with_name(record.name + ".tmp")
-    tmp_rec.write_text(json.dumps(out, indent=2, default=str))
-    os.replace(tmp_rec, record)
+    io.write_json(record, out, indent=2, default=str)
     return sfm_dir
 
 

@@ -8,10 +8,12 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from ..conf import fingerprint, merge, parse_overrides, to_json
+from ..datasets.common import read_manifest
 from ..evaluate import THRESHOLDS, evaluate
+from ..utils import io
 from ..utils.poses import read_poses
 from ..utils.cli import parse_args
 
@@ -19,13 +21,8 @@ logger = logging.getLogger("casp_hloc")
 
 
 def write_json(path: Path, data: Any) -> Path:
-    """Write ``data`` as JSON through a temporary file + ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
-    return path
+    """Write ``data`` as indented JSON (one trailing newline), atomically and durably."""
+    return io.write_json(path, data, end="\n", indent=2, default=str)
 
 
 class StepTimer:
@@ -59,6 +56,35 @@ class StepTimer:
         if self.skipped:
             data["skipped_steps"] = list(self.skipped)
         return write_json(self.path, data)
+
+
+def resolve_conf(confs: Mapping[str, Mapping], conf: str | Mapping | None, mini: bool,
+                 mini_preset: str, default_preset: str, what: str) -> tuple[str, dict]:
+    """(preset name, resolved conf) from a preset name of ``confs``, a conf dict (overrides of
+    ``default_preset``) or None (``mini_preset`` on the embedded dataset, else
+    ``default_preset``)."""
+    if conf is None:
+        conf = mini_preset if mini else default_preset
+    if isinstance(conf, str):
+        if conf not in confs:
+            raise ValueError(f"Unknown {what} pipeline conf {conf!r}; choose from {list(confs)}")
+        return conf, merge(confs[conf], {})
+    return "custom", merge(confs[default_preset], conf)
+
+
+def resolve_dataset(dataset: Path | None, generate: Callable[[], Path], generator_id: str,
+                    what: str, timer: StepTimer) -> tuple[Path, dict | None]:
+    """The dataset folder (``generate()``, timed as step "dataset", when ``dataset`` is None)
+    and its mini-dataset manifest (None for a real dataset); refuses another generator's
+    mini dataset."""
+    if dataset is None:
+        with timer.step("dataset"):
+            dataset = generate()
+    dataset = Path(dataset)
+    manifest = read_manifest(dataset) if dataset.is_dir() else None
+    if manifest is not None and manifest.get("generator") != generator_id:
+        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an {what} one")
+    return dataset, manifest
 
 
 def check_single_process(readme: str) -> None:

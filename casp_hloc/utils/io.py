@@ -77,9 +77,10 @@ def write_text(path: str | Path, text: str) -> Path:
     return write_bytes(path, text.encode("utf-8"))
 
 
-def write_json(path: str | Path, obj: Any, **kwargs) -> Path:
-    """Atomically and durably replace ``path`` with ``obj`` as JSON (``kwargs`` to json.dumps)."""
-    return write_text(path, json.dumps(obj, **kwargs))
+def write_json(path: str | Path, obj: Any, end: str = "", **kwargs) -> Path:
+    """Atomically and durably replace ``path`` with ``obj`` as JSON followed by ``end``
+    (``kwargs`` to json.dumps)."""
+    return write_text(path, json.dumps(obj, **kwargs) + end)
 
 
 def read_json(path: str | Path, what: str = "file") -> Any | None:

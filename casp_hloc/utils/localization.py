@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pickle
 import time
 from collections import Counter
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conf import merge, parse_overrides, to_json
+from . import io
 from .poses import write_poses
 from .cli import parse_args
 
@@ -104,19 +104,14 @@ def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: di
                        missing[:3])
     write_poses(results, {**poses, **{q: fb["pose"] for q, fb in fallbacks.items()}},
                 prepend_camera_name=prepend_camera_name)
-    tmp = logs_path.with_name(logs_path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
-    os.replace(tmp, logs_path)
+    io.write_bytes(logs_path, pickle.dumps({"conf": conf, **inputs, "loc": logs}))
     summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
                "num_localized": counts["localized"], "status_counts": {s: counts[s] for s in STATUSES},
                "failed": failed, "num_fallback": len(fallbacks),
                "fallback": {q: fb["source"] for q, fb in sorted(fallbacks.items())},
                "fallback_rule": fallback_rule if fallbacks else None,
                "num_without_pose": len(missing), "time_s": time.perf_counter() - t0}
-    tmp = summary_path.with_name(summary_path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, summary_path)
+    io.write_json(summary_path, summary, indent=2)
     return results
 
 
