@@ -199,7 +199,7 @@ def bench_e2e(args, world_sizes=(1,)):
         n = len(pairs.read_text().splitlines())
         for world in world_sizes:
             out = tmp / f"out{world}"
-            base = ["--images", str(images), "--pairs", str(pairs), "--export_dir", str(out),
+            base = ["--image_dir", str(images), "--pairs", str(pairs), "--export_dir", str(out),
                     "--conf", "casp_lite640", *_weights_args(args),
                     f"num_workers={args.num_workers}", f"batch_size={args.batch_size}"]
             if args.fast:

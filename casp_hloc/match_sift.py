@@ -1,6 +1,6 @@
 """COLMAP SIFT features + mutual nearest-neighbour matches, written as hloc files.
 
-    python -m casp_hloc.match_sift --images DIR --features feats-sift.h5 --matches matches-sift.h5 \\
+    python -m casp_hloc.match_sift --image_dir DIR --features feats-sift.h5 --matches matches-sift.h5 \\
         [--pairs pairs.txt] [--image_list list.txt]
 
 A baseline that needs no CasP weights: the files have the layout of :mod:`casp_hloc.match_pairs`
@@ -31,10 +31,9 @@ from tqdm import tqdm
 
 from . import colmap
 from .conf import merge, parse_overrides, to_json
-from .pairs_from_exhaustive import list_images
 from .utils import h5
-from .utils.cli import parse_args, run as run_cli_main
-from .utils.image import read_image
+from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
+from .utils.image import list_images, read_image
 from .utils.parsers import parse_image_list, parse_pairs
 
 logger = logging.getLogger("casp_hloc")
@@ -78,13 +77,13 @@ def mutual_nn(desc0: np.ndarray, desc1: np.ndarray, ratio: float = 0.8
     return m0, s0
 
 
-def main(images: Path, features: Path, matches: Path, pairs: Path | None = None,
+def main(image_dir: Path, features: Path, matches: Path, pairs: Path | None = None,
          image_list: Path | None = None, conf: dict | None = None,
          overwrite: bool = False) -> Path:
-    """Extract SIFT for every image of the pairs (or of ``images``/``image_list``) into
+    """Extract SIFT for every image of the pairs (or of ``image_dir``/``image_list``) into
     ``features`` and match every pair into ``matches``; returns ``matches``."""
     conf = merge(confs["sift"], conf or {})
-    images, features, matches = Path(images), Path(features), Path(matches)
+    images, features, matches = Path(image_dir), Path(features), Path(matches)
     if pairs is not None:
         pair_list = parse_pairs(pairs)
     else:
@@ -150,7 +149,8 @@ def main(images: Path, features: Path, matches: Path, pairs: Path | None = None,
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m casp_hloc.match_sift",
                                      description=__doc__.split("\n")[0])
-    parser.add_argument("--images", type=Path, required=True, help="image directory")
+    parser.add_argument("--image_dir", "--images", type=Path, required=True,
+                        action=DeprecatedAliases, help="image directory (--images: deprecated)")
     parser.add_argument("--features", type=Path, required=True, help="features h5 to write")
     parser.add_argument("--matches", type=Path, required=True, help="matches h5 to write")
     parser.add_argument("--pairs", type=Path, default=None,

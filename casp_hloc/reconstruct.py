@@ -1,6 +1,6 @@
 """One command from a folder of images to a COLMAP model with CasP matches.
 
-    python -m casp_hloc.reconstruct --images DIR --outputs DIR [--pairs FILE] [--conf casp_sfm]
+    python -m casp_hloc.reconstruct --image_dir DIR --outputs DIR [--pairs FILE] [--conf casp_sfm]
         [--camera_mode auto|single|per_folder|per_image] [--features F.h5 --matches M.h5]
 
 Steps (each resumable, every output written atomically):
@@ -38,21 +38,18 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-
 from . import colmap
 from .conf import merge, parse_overrides, to_json
-from .pairs_from_exhaustive import list_images
 from .triangulation import import_features_and_matches, move_model
+from .utils import io, viz
+from .utils.image import list_images
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
-from .utils.cli import parse_args, run as run_cli_main
+from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -70,9 +67,8 @@ confs = {
         # any key can be overridden). COLMAP itself tries up to init_num_trials initial pairs
         # and relaxes init_min_num_inliers / init_min_tri_angle by half, twice, before it
         # gives up. min_model_size stays 10 even for small sets (COLMAP uses
-        # min(10, 0.8 x images)): a lone smaller model is still kept, while a lower value makes
-        # COLMAP settle for a small first model (measured on sacre_coeur with OpenCV SIFT:
-        # 3/10 images with 3, 10/10 with 10).
+        # min(10, 0.8 x images)): a lone smaller model is still kept, while a lower value lets
+        # COLMAP stop at a small first model instead of growing it over the whole set.
         "mapper": {
             "min_model_size": 10, "min_num_matches": 15, "multiple_models": True,
             "max_num_models": 50, "init_num_trials": 200,
@@ -136,58 +132,12 @@ def pairs_for_images(names: list[str], exhaustive_max_images: int = 50, window: 
 
 # ----------------------------------------------------------------------------- picture
 def draw_model(model: colmap.SfMModel, path: Path, size: int = 800) -> Path:
-    """Top-down view (onto the plane orthogonal to the cameras' mean 'up' direction) of the
-    3D points (their colours) and cameras (dot + viewing direction), drawn with OpenCV."""
-    cams = [im for im in model.images.values() if im.registered]
-    canvas = np.full((size, size, 3), 255, np.uint8)
-    if not cams:
-        cv2.putText(canvas, "no registered images", (20, size // 2), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.8, (0, 0, 200), 2, cv2.LINE_AA)
-    else:
-        up = np.mean([im.R.T @ np.array([0.0, -1.0, 0.0]) for im in cams], 0)
-        up /= max(np.linalg.norm(up), 1e-12)
-        a = np.cross(up, [1.0, 0, 0]) if abs(up[0]) < 0.9 else np.cross(up, [0, 1.0, 0])
-        a /= np.linalg.norm(a)
-        b = np.cross(up, a)
-        centers = np.array([im.center for im in cams])
-        pts = model.xyz
-        both = np.concatenate([centers, pts]) if len(pts) else centers
-        uv = both @ np.stack([a, b], 1)
-        lo, hi = np.percentile(uv, 2, 0), np.percentile(uv, 98, 0)
-        lo = np.minimum(lo, (centers @ np.stack([a, b], 1)).min(0))
-        hi = np.maximum(hi, (centers @ np.stack([a, b], 1)).max(0))
-        scale = 0.9 * size / max(float((hi - lo).max()), 1e-9)
-        mid = (lo + hi) / 2
-
-        def to_px(x):
-            q = (np.asarray(x).reshape(-1, 3) @ np.stack([a, b], 1) - mid) * scale + size / 2
-            return np.round(q).astype(int)
-
-        if len(pts):
-            cols = (model.colors if model.colors is not None
-                    else np.full((len(pts), 3), 80, np.uint8))
-            xy = to_px(pts)
-            for dx in (-1, 0, 1):  # 3x3 dots, vectorised
-                for dy in (-1, 0, 1):
-                    x, y = xy[:, 0] + dx, xy[:, 1] + dy
-                    ok = (x >= 0) & (x < size) & (y >= 0) & (y < size)
-                    canvas[y[ok], x[ok]] = cols[ok][:, ::-1]  # RGB -> BGR
-        arrow = 0.04 * size / scale
-        for im, (x, y) in zip(cams, to_px(centers)):
-            d = im.R[2]  # viewing direction in world
-            (x2, y2), = to_px(im.center + arrow * d)
-            cv2.line(canvas, (x, y), (x2, y2), (200, 60, 0), 2, cv2.LINE_AA)
-            cv2.circle(canvas, (x, y), 4, (0, 0, 220), -1, cv2.LINE_AA)
+    """Top-down picture of ``model`` (:func:`casp_hloc.utils.viz.draw_model`) captioned with
+    its statistics."""
     st = colmap.model_stats(model)
     text = (f"{st['num_reg_images']}/{st['num_images']} images, {st['num_points3D']} points, "
             f"track {st['mean_track_length']:.2f}, reproj {st['mean_reprojection_error']:.2f}px")
-    cv2.putText(canvas, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    if not cv2.imwrite(str(tmp), canvas):
-        raise OSError(f"Could not write {path}")
-    os.replace(tmp, path)
-    return path
+    return viz.draw_model(model, path, text, size)
 
 
 # ----------------------------------------------------------------------------- mapping
@@ -250,13 +200,7 @@ def _failure_hints(db_stats: dict) -> str:
 
 
 # ----------------------------------------------------------------------------- main
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
-
-
-def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
+def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
          camera_mode: str = "auto", camera_model: str = "SIMPLE_RADIAL",
          camera_params: str | None = None, image_list: Path | None = None,
          features: Path | None = None, matches: Path | None = None, weights: str | None = None,
@@ -268,7 +212,7 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
     (hloc h5, pixel centres at integers) skip matching. Raises :class:`ReconstructionError`
     (after writing ``summary.json``) when no model can be built."""
     conf = merge(confs["casp_sfm"], conf or {})
-    images, outputs = Path(images), Path(outputs)
+    images, outputs = Path(image_dir), Path(outputs)
     if camera_mode not in colmap.CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {colmap.CAMERA_MODES}, got {camera_mode!r}")
     if (features is None) != (matches is None):
@@ -380,7 +324,7 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
             f"{db_stats['num_inlier_matches']} inlier matches). {reasons}. "
             f"{_failure_hints(db_stats)} COLMAP's log: "
             f"{attempts[-1]['log']}")})
-        _write_json(summary_path, summary)
+        io.write_json(summary_path, summary, indent=2, default=str)
         raise ReconstructionError(summary["reason"] + f" (see {summary_path})")
 
     # 5. keep the largest, report the others, summary + picture
@@ -408,7 +352,7 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
         logger.warning("%d other model(s) were built and not kept: %s", len(models) - 1,
                        [(s["num_reg_images"], s["num_points3D"]) for _, s in models[1:]])
     draw_model(model, sfm_dir / "reconstruction.png")
-    _write_json(summary_path, summary)
+    io.write_json(summary_path, summary, indent=2, default=str)
     logger.info("Reconstruction: %d / %d images registered, %d points, mean track length %.2f, "
                 "mean reprojection error %.3f px -> %s", best_stats["num_reg_images"], len(names),
                 best_stats["num_points3D"], best_stats["mean_track_length"],
@@ -419,7 +363,8 @@ def main(images: Path, outputs: Path, pairs: Path | None = None, conf: dict | No
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m casp_hloc.reconstruct",
                                      description=__doc__.split("\n")[0])
-    parser.add_argument("--images", type=Path, required=True, help="image directory")
+    parser.add_argument("--image_dir", "--images", type=Path, required=True,
+                        action=DeprecatedAliases, help="image directory (--images: deprecated)")
     parser.add_argument("--outputs", type=Path, required=True, help="output directory")
     parser.add_argument("--pairs", type=Path, default=None,
                         help="pairs file, default: generated (see module docs)")

@@ -203,7 +203,7 @@ def test_cli(setup, tmp_path):
     r = subprocess.run([sys.executable, "-m", "casp_hloc.reconstruct", "--help"],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "--camera_mode" in r.stdout and "--features" in r.stdout
-    out = reconstruct.cli(["--images", str(d / "images"), "--outputs", str(tmp_path / "o"),
+    out = reconstruct.cli(["--image_dir", str(d / "images"), "--outputs", str(tmp_path / "o"),
                            "--features", str(d / "feats.h5"), "--matches", str(d / "matches.h5"),
                            "--conf", "casp_sfm_fixed_intrinsics", "--camera_model", "PINHOLE",
                            "--camera_params", params, "num_threads=1"])
