@@ -42,7 +42,8 @@ sys.path.insert(0, str(ROOT))
 
 from casp_hloc import colmap, evaluate, reconstruct  # noqa: E402
 from casp_hloc.conf import merge  # noqa: E402
-from casp_hloc.pairs_from_exhaustive import list_images  # noqa: E402
+from casp_hloc.utils.image import list_images  # noqa: E402
+from colmap_sift import sift_reconstruct  # noqa: E402
 
 logger = logging.getLogger("casp_hloc")
 SHARED = ROOT.parent / "shared"
@@ -90,7 +91,7 @@ def run_sift(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -
     if cam is not None:
         mapper.update(ba_refine_focal_length=False, ba_refine_extra_params=False)
     t0 = time.perf_counter()
-    res = colmap.sift_reconstruct(
+    res = sift_reconstruct(
         images, out, camera_mode=args.camera_mode,
         camera_model=cam["model"] if cam else "SIMPLE_RADIAL",
         camera_params=",".join(map(str, cam["params"])) if cam else None,

@@ -10,7 +10,7 @@ is in the **hloc convention** (pixel centres at integer coordinates); the +0.5 s
 COLMAP's convention is applied here, in exactly one place (:func:`_to_colmap`), via
 :mod:`casp_hloc.utils.pixels`. Camera parameters (principal points) are COLMAP's.
 
-pycolmap 4.2 pitfalls handled here (see the project's pycolmap notes):
+pycolmap 4.2 pitfalls handled here:
 * two-view geometries are always written with an explicit ``config`` (UNDEFINED ones are
   silently dropped by 4.2, which yields 0 triangulated points);
 * databases for triangulation mirror the reference model's camera/rig/frame/image ids;
@@ -31,7 +31,6 @@ import logging
 import os
 import shutil
 import sys
-import time
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,7 +49,7 @@ INVALID_ID = -1
 
 
 def check_version() -> None:
-    """Warn once per call site if the installed pycolmap is outside the tested range."""
+    """Log a warning (on every call) if the installed pycolmap is outside the tested range."""
     v = tuple(int(x) for x in pycolmap.__version__.split(".")[:2])
     lo = tuple(int(x) for x in TESTED_PYCOLMAP[0].split("."))
     hi = tuple(int(x) for x in TESTED_PYCOLMAP[1].split("."))
@@ -470,11 +469,6 @@ def database_stats(database_path: str | Path) -> dict:
                 "num_inlier_matches": db.num_inlier_matches()}
 
 
-def database_images(database_path: str | Path) -> dict[str, int]:
-    with pycolmap.Database.open(str(database_path)) as db:
-        return {im.name: im.image_id for im in db.read_all_images()}
-
-
 def database_cameras(database_path: str | Path) -> dict[str, dict]:
     """{image name: camera dict} from a database."""
     with pycolmap.Database.open(str(database_path)) as db:
@@ -820,45 +814,7 @@ def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: M
     return out
 
 
-# ----------------------------------------------------------------------------- SIFT baseline
-def sift_reconstruct(image_dir: str | Path, output_dir: str | Path,
-                     image_names: list[str] | None = None, camera_mode: str = "auto",
-                     camera_model: str = "SIMPLE_RADIAL", camera_params: str | None = None,
-                     max_num_features: int = 8192,
-                     num_threads: int = -1, seed: int | None = 0,
-                     mapper_options: Mapping | None = None, verbose: bool = False) -> dict:
-    """COLMAP's own pipeline (SIFT extraction, exhaustive matching + verification,
-    incremental mapping) for baselines. Returns {"models": [(dir, stats)], "timings": {...}}."""
-    output_dir = Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    db = output_dir / "database.db"
-    _remove_db(db)
-    mode = getattr(pycolmap.CameraMode, camera_mode.upper())
-    timings = {}
-    _seed(seed)
-    ver = {"ransac": {"random_seed": int(seed)}} if seed is not None else {}
-    with colmap_logging(verbose):
-        t0 = time.perf_counter()
-        pycolmap.extract_features(
-            str(db), str(image_dir), image_names=list(image_names or []), camera_mode=mode,
-            reader_options={"camera_model": camera_model,
-                            **({"camera_params": camera_params} if camera_params else {})},
-            extraction_options={"num_threads": int(num_threads), "use_gpu": False,
-                                "sift": {"max_num_features": int(max_num_features)}},
-            device=pycolmap.Device.cpu)
-        timings["extract"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        pycolmap.match_exhaustive(str(db), matching_options={"num_threads": int(num_threads),
-                                                             "use_gpu": False},
-                                  verification_options=ver, device=pycolmap.Device.cpu)
-        timings["match"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    models = incremental_mapping(db, output_dir / "models", image_dir, options=mapper_options,
-                                 num_threads=num_threads, seed=seed, verbose=verbose)
-    timings["mapping"] = time.perf_counter() - t0
-    return {"models": models, "timings": timings, "database": database_stats(db)}
-
-
+# ----------------------------------------------------------------------------- SIFT
 def sift_extractor(max_num_features: int = 4096, max_num_orientations: int = 1,
                    peak_threshold: float | None = None, num_threads: int = 1):
     """A COLMAP SIFT extractor (CPU): returns ``extract(gray (H,W) uint8) -> (keypoints (K,2)

@@ -192,18 +192,6 @@ def test_mapping_from_exact_matches(tmp_path, data):
         colmap.incremental_mapping(db, tmp_path / "m2", options={"not_an_option": 1})
 
 
-@pytest.mark.slow
-@pytest.mark.shared
-def test_sift_baseline_on_sacre_coeur(shared_dir, tmp_path):
-    images = shared_dir / "datasets" / "sacre_coeur" / "mapping"
-    if not images.exists():
-        pytest.skip(f"{images} not available")
-    res = colmap.sift_reconstruct(images, tmp_path, num_threads=2)
-    best = res["models"][0][1]
-    assert best["num_reg_images"] >= 9 and best["mean_reprojection_error"] < 1.0
-    assert set(res["timings"]) == {"extract", "match", "mapping"}
-
-
 def test_import_images_camera_modes(tmp_path, data):
     scene, _, _ = data
     from casp_hloc.synthetic import intrinsics, look_at

@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from casp_hloc import colmap, evaluate, match_sift, reconstruct
 from casp_hloc.utils import h5
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from colmap_sift import sift_reconstruct  # noqa: E402  (COLMAP's own pipeline, a benchmark baseline)
 
 pytestmark = [pytest.mark.slow, pytest.mark.shared]
 
@@ -83,3 +88,13 @@ def test_strecha_fountain_sift_matches_ground_truth(shared_dir, tmp_path):
         {im.name: (im.R, im.t) for im in model.images.values() if im.registered},
         {im.name: (im.R, im.t) for im in gt.images.values()})
     assert acc["max_rotation_error_deg"] < 0.5 and acc["max_center_error"] < 0.1  # metres
+
+
+def test_sift_baseline_on_sacre_coeur(shared_dir, tmp_path):
+    images = shared_dir / "datasets" / "sacre_coeur" / "mapping"
+    if not images.exists():
+        pytest.skip(f"{images} not available")
+    res = sift_reconstruct(images, tmp_path, num_threads=2)
+    best = res["models"][0][1]
+    assert best["num_reg_images"] >= 9 and best["mean_reprojection_error"] < 1.0
+    assert set(res["timings"]) == {"extract", "match", "mapping"}
