@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from casp_hloc import colmap
-from casp_hloc.datasets import MANIFEST, aachen, inloc, read_manifest
+from casp_hloc.datasets import MANIFEST, aachen, inloc, mini_aachen, mini_inloc, read_manifest
 from casp_hloc.datasets.common import build_cached
 from casp_hloc.synthetic import project
 from casp_hloc.utils.parsers import parse_image_list, parse_pairs
@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("datasets")
-    aachen.main(dataset_root=root, variant="small")
-    inloc.main(dataset_root=root, variant="small")
+    mini_aachen.main(dataset_root=root, variant="small")
+    mini_inloc.main(dataset_root=root, variant="small")
     return root
 
 
@@ -36,8 +36,8 @@ def _files(folder: Path) -> set[str]:
 # ----------------------------------------------------------------------------- Aachen
 def test_aachen_layout_is_exactly_the_documented_one(root):
     ds = root / "mini_aachen_small"
-    v = aachen.VARIANTS["small"]
-    _, db, day, night = aachen.build_views(v)
+    v = mini_aachen.VARIANTS["small"]
+    _, db, day, night = mini_aachen.build_views(v)
     expected = {f"images_upright/{x.name}" for x in db + day + night}
     expected |= {f"3D-models/aachen_v_1_1/{f}.bin" for f in ("cameras", "images", "points3D")}
     expected |= {"queries/day_time_queries_with_intrinsics.txt",
@@ -59,7 +59,7 @@ def test_aachen_layout_is_exactly_the_documented_one(root):
 
 def test_aachen_reference_model_and_ground_truth(root):
     ds = root / "mini_aachen_small"
-    _, db, day, night = aachen.build_views(aachen.VARIANTS["small"])
+    _, db, day, night = mini_aachen.build_views(mini_aachen.VARIANTS["small"])
     model = colmap.read_model(ds / aachen.MODEL_DIR, with_xys=True)
     assert sorted(im.name for im in model.images.values()) == sorted(x.name for x in db)
     assert len(model.point3D_ids) > 100
@@ -144,13 +144,13 @@ def test_aachen_check_layout_malformed_files(root, tmp_path):
 def test_generation_is_cached_and_never_deletes_foreign_folders(root, tmp_path):
     ds = root / "mini_aachen_small"
     stamp = (ds / MANIFEST).stat().st_mtime_ns
-    assert aachen.main(dataset_root=root, variant="small") == ds
+    assert mini_aachen.main(dataset_root=root, variant="small") == ds
     assert (ds / MANIFEST).stat().st_mtime_ns == stamp  # reused, not regenerated
     foreign = tmp_path / "mini_aachen_small"
     foreign.mkdir()
     (foreign / "mine.txt").write_text("user data")
     with pytest.raises(FileExistsError, match="not a casp_hloc mini dataset"):
-        aachen.main(dataset_root=tmp_path, variant="small")
+        mini_aachen.main(dataset_root=tmp_path, variant="small")
     assert (foreign / "mine.txt").exists()
 
 
@@ -168,8 +168,8 @@ def test_interrupted_generation_leaves_no_dataset(tmp_path):
 # ----------------------------------------------------------------------------- InLoc
 def test_inloc_layout_is_exactly_the_documented_one(root):
     ds = root / "mini_inloc_small"
-    v = inloc.VARIANTS["small"]
-    floors = inloc.build_floors(v)
+    v = mini_inloc.VARIANTS["small"]
+    floors = mini_inloc.build_floors(v)
     expected = {MANIFEST, f"pairs/pairs-query-gt{v.num_retrieved}.txt"}
     for floor, fl in floors.items():
         expected.add(f"ground_truth/poses_{floor}.txt")
@@ -189,7 +189,7 @@ def test_inloc_layout_is_exactly_the_documented_one(root):
 
 def test_inloc_scans_and_alignments_reproduce_the_scene(root):
     ds = root / "mini_inloc_small"
-    floors = inloc.build_floors(inloc.VARIANTS["small"])
+    floors = mini_inloc.build_floors(mini_inloc.VARIANTS["small"])
     for floor, fl in floors.items():
         for scan, P in fl["scans"].items():
             P_read = inloc.read_alignment(
@@ -248,7 +248,8 @@ def test_inloc_check_layout_names_missing_files(root, tmp_path):
         inloc.check_layout(ds)
 
 
-@pytest.mark.parametrize("module", ["casp_hloc.datasets.aachen", "casp_hloc.datasets.inloc"])
+@pytest.mark.parametrize("module", ["casp_hloc.datasets.mini_aachen", "casp_hloc.datasets.mini_inloc",
+                                    "casp_hloc.datasets.aachen", "casp_hloc.datasets.inloc"])
 def test_generator_cli_help(module):
     out = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, capture_output=True,
                          text=True, timeout=120)

@@ -20,7 +20,7 @@ import pytest
 
 from casp_hloc import match_pairs
 from casp_hloc.conf import merge
-from casp_hloc.datasets import aachen as aachen_ds
+from casp_hloc.datasets import aachen as aachen_ds, mini_aachen
 from casp_hloc.datasets import read_manifest
 from casp_hloc.pipelines import aachen as pipeline
 from casp_hloc.utils import h5
@@ -35,14 +35,14 @@ FAST = {"matcher": {"num_workers": 0, "model": {"threshold": 0.0}}}  # random we
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    return aachen_ds.main(dataset_root=tmp_path_factory.mktemp("datasets"), variant="small")
+    return mini_aachen.main(dataset_root=tmp_path_factory.mktemp("datasets"), variant="small")
 
 
 def _write_ground_truth_matches(dataset: Path, outputs: Path, num_covis: int,
                                 variant: str = "small") -> dict:
     """Exact tracks of the synthetic scene written as the pipeline's four h5 files (database
     features + all database pairs; database + query features + all query-database pairs)."""
-    scene, db, day, night = aachen_ds.build_views(aachen_ds.VARIANTS[variant])
+    scene, db, day, night = mini_aachen.build_views(mini_aachen.VARIANTS[variant])
     views = db + day + night
     tracks = scene.make_tracks(views, num_points=3000, seed=3)
     _, conf = pipeline.resolve_conf(None, mini=True)
@@ -101,7 +101,7 @@ def test_ground_truth_matches_localize_every_query(dataset, tmp_path):
 def test_poses_only_model_and_day_only_dataset(tmp_path, variant, caplog):
     """A reference model without 3D points gets database pairs from the poses; a dataset
     without night queries (empty night list) runs, and only its day queries are evaluated."""
-    dataset = aachen_ds.main(dataset_root=tmp_path / "datasets", variant=variant)
+    dataset = mini_aachen.main(dataset_root=tmp_path / "datasets", variant=variant)
     manifest = read_manifest(dataset)
     layout = aachen_ds.check_layout(dataset)
     outputs = tmp_path / "out"
@@ -120,7 +120,7 @@ def test_poses_only_model_and_day_only_dataset(tmp_path, variant, caplog):
         assert "has no 3D points" in caplog.text and "from the poses" in caplog.text
         assert len(sfm_pairs) >= manifest["num_db"] - 1  # every image paired
         assert {n for p in sfm_pairs for n in p} == {
-            v.name for v in aachen_ds.build_views(aachen_ds.VARIANTS[variant])[1]}
+            v.name for v in mini_aachen.build_views(mini_aachen.VARIANTS[variant])[1]}
         assert ev["day"] == [1.0, 1.0, 1.0] and ev["night"] == [1.0, 1.0, 1.0]
     else:
         assert layout["num_queries"] == {"day": 2, "night": 0}

@@ -20,7 +20,7 @@ import pytest
 
 from casp_hloc import localize_inloc, match_pairs
 from casp_hloc.conf import merge
-from casp_hloc.datasets import inloc as inloc_ds
+from casp_hloc.datasets import inloc as inloc_ds, mini_inloc
 from casp_hloc.datasets import read_manifest
 from casp_hloc.pipelines import inloc as pipeline
 from casp_hloc.utils import h5
@@ -32,13 +32,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
-    return inloc_ds.main(dataset_root=tmp_path_factory.mktemp("datasets"), variant="small")
+    return mini_inloc.main(dataset_root=tmp_path_factory.mktemp("datasets"), variant="small")
 
 
 def _write_ground_truth_matches(dataset: Path, features: Path, matches: Path) -> None:
     """Exact tracks per floor (cutouts + queries) as hloc files; pairs across floors get an
     empty (all -1) matches0, as a matcher finding nothing would write."""
-    floors = inloc_ds.build_floors(inloc_ds.VARIANTS["small"])
+    floors = mini_inloc.build_floors(mini_inloc.VARIANTS["small"])
     index = {}
     for fl in floors.values():
         views = fl["cutouts"] + fl["queries"]
@@ -188,7 +188,7 @@ def test_localize_inloc_without_matches_gets_fallback_lines(dataset, tmp_path):
     assert sorted(poses) == sorted(Path(q).name for q in queries)  # one line per query
     assert summary["num_fallback"] == len(queries) and summary["num_without_pose"] == 0
     # no matches: the first retrieved cutout; its pose is estimated from its own scan
-    truth = {v.name: v for fl in inloc_ds.build_floors(inloc_ds.VARIANTS["small"]).values()
+    truth = {v.name: v for fl in mini_inloc.build_floors(mini_inloc.VARIANTS["small"]).values()
              for v in fl["cutouts"]}
     for q in queries:
         top = next(r for qq, r in plist if qq == q)

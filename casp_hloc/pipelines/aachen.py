@@ -44,9 +44,9 @@ from typing import Mapping
 
 from .. import localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses, triangulation
 from ..conf import merge
-from ..datasets import aachen as aachen_ds
-from ..datasets.common import read_manifest
+from ..datasets import aachen as aachen_ds, mini_aachen
 from ..utils.parsers import parse_image_list, parse_pairs, write_pairs
+from . import common
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
                      run_cli)
 from ..utils.cli import run as run_cli_main
@@ -81,13 +81,7 @@ confs["casp_aachen_mini"] = merge(confs["casp_aachen"], {
 def resolve_conf(conf: str | Mapping | None, mini: bool) -> tuple[str, dict]:
     """(preset name, resolved conf): a preset name, a full conf dict, or None (the mini preset
     on the embedded dataset, ``casp_aachen`` otherwise)."""
-    if conf is None:
-        conf = "casp_aachen_mini" if mini else "casp_aachen"
-    if isinstance(conf, str):
-        if conf not in confs:
-            raise ValueError(f"Unknown Aachen pipeline conf {conf!r}; choose from {list(confs)}")
-        return conf, merge(confs[conf], {})
-    return "custom", merge(confs["casp_aachen"], conf)
+    return common.resolve_conf(confs, conf, mini, "casp_aachen_mini", "casp_aachen", "Aachen")
 
 
 def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
@@ -113,14 +107,9 @@ def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
 
 
 def _resolve_dataset(dataset, dataset_root, variant, timer: StepTimer) -> tuple[Path, dict | None]:
-    if dataset is None:
-        with timer.step("dataset"):
-            dataset = aachen_ds.main(dataset_root=dataset_root, variant=variant)
-    dataset = Path(dataset)
-    manifest = read_manifest(dataset) if dataset.is_dir() else None
-    if manifest is not None and manifest.get("generator") != "casp_hloc.datasets.aachen":
-        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an Aachen one")
-    return dataset, manifest
+    return common.resolve_dataset(
+        dataset, lambda: mini_aachen.main(dataset_root=dataset_root, variant=variant),
+        mini_aachen.GENERATOR_ID, "Aachen", timer)
 
 
 def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict, list, Path]:
@@ -257,12 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--query_pairs", type=Path, default=None,
                         help="retrieval pairs 'query db', e.g. hloc's pairs-query-netvlad50.txt "
                              "(required with --dataset)")
-    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, aachen_ds.VARIANTS, "casp_aachen_mini", "casp_aachen")
+    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, mini_aachen.VARIANTS, "casp_aachen_mini", "casp_aachen")
     return parser
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, resolve_conf, aachen_ds.is_mini, "aachen", argv)
+    return run_cli(build_parser(), main, resolve_conf, mini_aachen.is_mini, "aachen", argv)
 
 
 if __name__ == "__main__":

@@ -28,9 +28,9 @@ from typing import Mapping
 
 from .. import localize_inloc, match_pairs
 from ..conf import merge
-from ..datasets import inloc as inloc_ds
-from ..datasets.common import read_manifest
+from ..datasets import inloc as inloc_ds, mini_inloc
 from ..utils.parsers import parse_pairs
+from . import common
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
                      run_cli)
 from ..utils.cli import run as run_cli_main
@@ -57,13 +57,7 @@ confs["casp_inloc_mini"] = merge(confs["casp_inloc"], {
 def resolve_conf(conf: str | Mapping | None, mini: bool) -> tuple[str, dict]:
     """(preset name, resolved conf) from a preset name, a conf dict (overrides of
     ``casp_inloc``) or None (``casp_inloc_mini`` on the embedded dataset, else ``casp_inloc``)."""
-    if conf is None:
-        conf = "casp_inloc_mini" if mini else "casp_inloc"
-    if isinstance(conf, str):
-        if conf not in confs:
-            raise ValueError(f"Unknown InLoc pipeline conf {conf!r}; choose from {list(confs)}")
-        return conf, merge(confs[conf], {})
-    return "custom", merge(confs["casp_inloc"], conf)
+    return common.resolve_conf(confs, conf, mini, "casp_inloc_mini", "casp_inloc", "InLoc")
 
 
 def output_paths(outputs: Path, conf: Mapping, pairs: Path) -> dict[str, Path]:
@@ -104,13 +98,9 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, pairs: Pa
     outputs = Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
     timer = StepTimer(outputs / "timings.json")
-    if dataset is None:
-        with timer.step("dataset"):
-            dataset = inloc_ds.main(dataset_root=dataset_root, variant=variant)
-    dataset = Path(dataset)
-    manifest = read_manifest(dataset) if dataset.is_dir() else None
-    if manifest is not None and manifest.get("generator") != "casp_hloc.datasets.inloc":
-        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an InLoc one")
+    dataset, manifest = common.resolve_dataset(
+        dataset, lambda: mini_inloc.main(dataset_root=dataset_root, variant=variant),
+        mini_inloc.GENERATOR_ID, "InLoc", timer)
     name, conf = resolve_conf(conf, manifest is not None)
     if skip_matches is not None:
         conf["localization"]["skip_matches"] = int(skip_matches)
@@ -155,12 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
                              "(required with --dataset)")
     parser.add_argument("--skip_matches", type=int, default=None,
                         help="ignore cutouts with fewer matches (default: the conf's, 20)")
-    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, inloc_ds.VARIANTS, "casp_inloc_mini", "casp_inloc")
+    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, mini_inloc.VARIANTS, "casp_inloc_mini", "casp_inloc")
     return parser
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, resolve_conf, inloc_ds.is_mini, "inloc", argv)
+    return run_cli(build_parser(), main, resolve_conf, mini_inloc.is_mini, "inloc", argv)
 
 
 if __name__ == "__main__":
