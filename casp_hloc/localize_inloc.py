@@ -54,7 +54,8 @@ from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
 from .utils.pixels import resized_to_original
-from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
+from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
+                                 write_outputs)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -277,24 +278,11 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                 log.update({"camera": cam, "num_matches": corr["num_matches"],
                             "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
                             "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})
-                if corr["num_matches"] == 0:
-                    status = "no_matches"
-                elif len(corr["p2d"]) == 0:
-                    status = "no_3d_points"
-                else:
-                    pnp = colmap.estimate_absolute_pose(
-                        corr["p2d"], corr["p3d"], cam, max_error=conf["ransac"]["max_error"],
-                        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
-                        refine_focal_length=conf["refinement"]["refine_focal_length"],
-                        refine_extra_params=conf["refinement"]["refine_extra_params"])
-                    log["PnP_ret"] = pnp
-                    if pnp is None:
-                        status = "pnp_failed"
-                    elif pnp["num_inliers"] < conf["min_num_inliers"]:
-                        status = "too_few_inliers"
-                    else:
-                        status = "localized"
-                        poses[q] = (pnp["qvec"], pnp["t"])
+                status, pnp = estimate_pose(corr["p2d"], corr["p3d"], cam, corr["num_matches"],
+                                            conf)
+                log["PnP_ret"] = pnp
+                if status == "localized":
+                    poses[q] = (pnp["qvec"], pnp["t"])
             log["status"] = status
             if status != "localized" and conf["fallback"]:
                 fb = _fallback(dataset_dir, retrieved, pairs, cutout_poses, conf["seed"])

@@ -48,7 +48,8 @@ from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
-from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
+from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
+                                 write_outputs)
 from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
@@ -123,21 +124,9 @@ def _pose_from(model, qname, qcam, kpq, db_ids, fm, conf):
     idx, pids, num_matches = correspondences_2d3d(model, qname, db_ids, fm)
     log = {"db": [model.images[i].name for i in db_ids], "num_matches": num_matches,
            "keypoint_idx": idx, "points3D_ids": pids, "PnP_ret": None}
-    if num_matches == 0:
-        return "no_matches", log
-    if len(idx) == 0:
-        return "no_3d_points", log
-    ret = colmap.estimate_absolute_pose(
-        kpq[idx], model.lookup_xyz(pids), qcam, max_error=conf["ransac"]["max_error"],
-        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
-        refine_focal_length=conf["refinement"]["refine_focal_length"],
-        refine_extra_params=conf["refinement"]["refine_extra_params"])
-    log["PnP_ret"] = ret
-    if ret is None:
-        return "pnp_failed", log
-    if ret["num_inliers"] < conf["min_num_inliers"]:
-        return "too_few_inliers", log
-    return "localized", log
+    status, log["PnP_ret"] = estimate_pose(kpq[idx], model.lookup_xyz(pids), qcam, num_matches,
+                                           conf)
+    return status, log
 
 
 FALLBACK_RULE = ("pose of the retrieved database image with the most matches (or, without a "

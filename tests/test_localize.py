@@ -215,3 +215,26 @@ def test_pnp_threshold_is_checked_against_the_image_size(caplog):
     with caplog.at_level("INFO", logger="casp_hloc"):
         log_pnp_threshold(48.0, [320], 10)  # InLoc's 48 px on small images
     assert "is large for 320 px queries" in caplog.text
+
+
+def test_estimate_pose_status_ladder():
+    from casp_hloc.synthetic import intrinsics, look_at
+    from casp_hloc.utils.localization import estimate_pose
+    from casp_hloc.utils.pixels import colmap_to_hloc
+
+    rng = np.random.default_rng(0)
+    K = intrinsics(320, 240, 60.0)
+    R, t = look_at(np.array([0.0, -5.0, 1.0]), np.array([0.0, 0.0, 1.0]))
+    p3d = rng.uniform([-1, -1, 0], [1, 1, 2], (60, 3))
+    cam_pts = p3d @ R.T + t
+    p2d = colmap_to_hloc(cam_pts[:, :2] / cam_pts[:, 2:] * K[0, 0] + K[:2, 2])
+    camera = {"model": "PINHOLE", "width": 320, "height": 240,
+              "params": [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]}
+    conf = {**localize_sfm.confs["default"], "seed": 0}
+    status, ret = estimate_pose(p2d, p3d, camera, len(p2d), conf)
+    assert status == "localized" and ret["num_inliers"] == len(p2d)
+    np.testing.assert_allclose(ret["R"], R, atol=1e-6)
+    assert estimate_pose(p2d[:0], p3d[:0], camera, 0, conf) == ("no_matches", None)
+    assert estimate_pose(p2d[:0], p3d[:0], camera, 12, conf) == ("no_3d_points", None)
+    status, ret = estimate_pose(p2d, p3d, camera, len(p2d), {**conf, "min_num_inliers": 61})
+    assert status == "too_few_inliers" and ret["num_inliers"] == 60

@@ -1,6 +1,7 @@
 """What the localizers (:mod:`casp_hloc.localize_sfm`, :mod:`casp_hloc.localize_inloc`) share:
-query statuses, the check of an earlier run, the outputs beside the poses file
-(``<results>_logs.pkl`` in hloc's layout, ``<results>_summary.json``) and the CLI tail.
+query statuses and the PnP status ladder (:func:`estimate_pose`), the check of an earlier run,
+the outputs beside the poses file (``<results>_logs.pkl`` in hloc's layout,
+``<results>_summary.json``) and the CLI tail.
 
 Fallback poses: a query that cannot be localized still gets a line in the poses file (the
 benchmark servers expect one per query) when the localizer's ``fallback`` is on; the pose is
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import colmap
 from ..conf import merge, parse_overrides, to_json
 from . import io
 from .poses import write_poses
@@ -28,6 +30,28 @@ logger = logging.getLogger("casp_hloc")
 
 STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
             "too_few_inliers")
+
+
+def estimate_pose(p2d: np.ndarray, p3d: np.ndarray, camera: dict, num_matches: int, conf: dict
+                  ) -> tuple[str, dict | None]:
+    """The status ladder of one query: ``no_matches`` (no 2D-2D match), ``no_3d_points`` (no
+    match reaches a 3D point), ``pnp_failed``, ``too_few_inliers`` (below
+    ``conf["min_num_inliers"]``) or ``localized``; with the PnP result (None before PnP or when
+    it fails). ``conf`` holds the localizer's ``ransac``, ``refinement`` and ``seed`` entries."""
+    if num_matches == 0:
+        return "no_matches", None
+    if len(p2d) == 0:
+        return "no_3d_points", None
+    ret = colmap.estimate_absolute_pose(
+        p2d, p3d, camera, max_error=conf["ransac"]["max_error"],
+        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
+        refine_focal_length=conf["refinement"]["refine_focal_length"],
+        refine_extra_params=conf["refinement"]["refine_extra_params"])
+    if ret is None:
+        return "pnp_failed", None
+    if ret["num_inliers"] < conf["min_num_inliers"]:
+        return "too_few_inliers", ret
+    return "localized", ret
 
 
 THRESHOLD_RANGE = (0.002, 0.03)  # PnP threshold / image size usually chosen (hloc's presets)
