@@ -20,7 +20,8 @@ import shutil
 import struct
 import time
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from dataclasses import asdict
+from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -225,6 +226,27 @@ def overlap_scores(scene, query_view, query_depth: np.ndarray, views: Sequence,
         return np.zeros(len(views))
     X = backproject(xy, z[keep], query_view.K, query_view.R, query_view.t)
     return np.array([scene.visible(X, v).mean() for v in views])
+
+
+def build_variant(generator: str, version: int, variants: Mapping, variant: str, target: Path,
+                  generate: Callable[[Path, Any], dict], overwrite: bool = False) -> Path:
+    """:func:`build_cached` of ``variants[variant]`` (``generate(folder, params)``) into
+    ``target``, identified by generator id, version, variant name and its parameters."""
+    if variant not in variants:
+        raise ValueError(f"Unknown variant {variant!r}; choose from {list(variants)}")
+    params = variants[variant]
+    identity = {"generator": generator, "version": version, "variant": variant,
+                "params": asdict(params)}
+    return build_cached(target, identity, lambda out: generate(out, params), overwrite=overwrite)
+
+
+def generator_cli(build_parser: Callable, main: Callable[..., Path], argv=None) -> Path:
+    """Run a generator's ``main`` with its parsed flags; print and return the folder."""
+    from ..utils.cli import parse_args
+
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
 
 
 def generated_by(dataset: Path, generator: str) -> bool:

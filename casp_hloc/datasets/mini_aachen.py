@@ -21,15 +21,16 @@ camera parameters are COLMAP's (principal point (W/2, H/2) for a centred camera)
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .aachen import IMAGE_DIRS, MODEL_DIR, QUERY_LISTS
-from .common import (build_cached, default_root, generated_by, generator_parser, overlap_scores,
-                     photometric, pose_lines, write_colmap_binary, write_image, write_text)
-from ..utils.cli import parse_args, run as run_cli_main
+from .common import (build_variant, default_root, generated_by, generator_cli, generator_parser,
+                     overlap_scores, photometric, pose_lines, write_colmap_binary, write_image,
+                     write_text)
+from ..utils.cli import run as run_cli_main
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.aachen"  # the manifest's generator id (kept: caches stay valid)
@@ -203,12 +204,8 @@ def generate(out: Path, variant: Variant) -> dict:
 def main(dataset_root: Path | None = None, variant: str = "default",
          overwrite: bool = False) -> Path:
     """Generate (or reuse) the embedded mini Aachen dataset; returns its folder."""
-    if variant not in VARIANTS:
-        raise ValueError(f"Unknown variant {variant!r}; choose from {list(VARIANTS)}")
-    identity = {"generator": GENERATOR_ID, "version": GENERATOR_VERSION,
-                "variant": variant, "params": asdict(VARIANTS[variant])}
-    return build_cached(dataset_dir(dataset_root, variant), identity,
-                        lambda out: generate(out, VARIANTS[variant]), overwrite=overwrite)
+    return build_variant(GENERATOR_ID, GENERATOR_VERSION, VARIANTS, variant,
+                         dataset_dir(dataset_root, variant), generate, overwrite)
 
 
 def is_mini(dataset: Path) -> bool:
@@ -221,9 +218,7 @@ def build_parser():
 
 
 def cli(argv=None):
-    out = main(**vars(parse_args(build_parser(), argv)))
-    print(out)
-    return out
+    return generator_cli(build_parser, main, argv)
 
 
 if __name__ == "__main__":

@@ -11,15 +11,15 @@ synthetic room (world unit 1 m) with its own frame, like InLoc's DUC1 and DUC2.
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .common import (build_cached, default_root, generated_by, generator_parser, overlap_scores,
-                     photometric, pose_lines, write_image, write_text)
+from .common import (build_variant, default_root, generated_by, generator_cli, generator_parser,
+                     overlap_scores, photometric, pose_lines, write_image, write_text)
 from .inloc import ALIGNMENT_DIR, CUTOUT_DIR, QUERY_DIR, parse_cutout_name, query_camera
-from ..utils.cli import parse_args, run as run_cli_main
+from ..utils.cli import run as run_cli_main
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.inloc"  # the manifest's generator id (kept: caches stay valid)
@@ -173,12 +173,8 @@ def generate(out: Path, variant: Variant) -> dict:
 def main(dataset_root: Path | None = None, variant: str = "default",
          overwrite: bool = False) -> Path:
     """Generate (or reuse) the embedded mini InLoc dataset; returns its folder."""
-    if variant not in VARIANTS:
-        raise ValueError(f"Unknown variant {variant!r}; choose from {list(VARIANTS)}")
-    identity = {"generator": GENERATOR_ID, "version": GENERATOR_VERSION,
-                "variant": variant, "params": asdict(VARIANTS[variant])}
-    return build_cached(dataset_dir(dataset_root, variant), identity,
-                        lambda out: generate(out, VARIANTS[variant]), overwrite=overwrite)
+    return build_variant(GENERATOR_ID, GENERATOR_VERSION, VARIANTS, variant,
+                         dataset_dir(dataset_root, variant), generate, overwrite)
 
 
 def is_mini(dataset: Path) -> bool:
@@ -191,9 +187,7 @@ def build_parser():
 
 
 def cli(argv=None):
-    out = main(**vars(parse_args(build_parser(), argv)))
-    print(out)
-    return out
+    return generator_cli(build_parser, main, argv)
 
 
 if __name__ == "__main__":
