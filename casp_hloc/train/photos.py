@@ -2,7 +2,7 @@
 
 Two sources, both freely licensed (see the model card, ``casp_hloc/weights/README.md``):
 
-- ``--photos_cc``: a folder with ``images/`` (the project's ``train_photos_cc`` reference data), copied as is;
+- ``--photos_cc``: a folder with ``images/`` (e.g. the ``train_photos_cc`` reference photos), copied as is;
 - ``--debian_list``: a ``debian_photos.tsv`` (``package version path width height bytes license``,
   ``#`` comments) naming photographs inside Debian packages. The packages are read from
   ``--deb_dir`` (``*.deb`` files; ``--download`` fetches the missing ones with ``apt-get download``),
