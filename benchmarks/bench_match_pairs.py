@@ -6,7 +6,7 @@
         [--threads N] [--num_workers W] [--fast]
     python benchmarks/bench_match_pairs.py dist --max_pairs 8   # 1 vs 2 CPU processes (torchrun)
 
-e2e/dist use ../shared/datasets/sacre_coeur/mapping (exhaustive pairs) unless --images is given.
+e2e/dist use ../shared/datasets/sacre_coeur/mapping (exhaustive pairs) unless --image_dir is given.
 Coordinates everywhere: original pixels, pixel centres at integers.
 """
 from __future__ import annotations
@@ -28,6 +28,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the synthetic semi-dense generator lives with the tests
 sys.path.insert(0, str(REPO / "benchmarks"))  # hloc_merge, when run from elsewhere
+
+from casp_hloc.utils.cli import DeprecatedAliases  # noqa: E402
+
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
 
@@ -189,9 +192,9 @@ def _matched_rate(log: str) -> tuple[float, float]:
 
 
 def bench_e2e(args, world_sizes=(1,)):
-    images = Path(args.images or SACRE_COEUR)
+    images = Path(args.image_dir or SACRE_COEUR)
     if not images.is_dir():
-        raise SystemExit(f"{images} not found (give --images)")
+        raise SystemExit(f"{images} not found (give --image_dir)")
     rows = []
     with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
         tmp = Path(tmp)
@@ -290,7 +293,8 @@ def main(argv=None):
     parser.add_argument("--matches", type=int, default=2000, help="merge: matches per pair")
     parser.add_argument("--num_images", type=int, default=5000, help="merge: number of images")
     parser.add_argument("--images_n", type=int, default=8, help="precision: number of images")
-    parser.add_argument("--images", type=Path, help="e2e/dist: image folder")
+    parser.add_argument("--image_dir", "--images", type=Path, action=DeprecatedAliases,
+                        help="e2e/dist: image folder (--images: deprecated)")
     parser.add_argument("--max_pairs", type=int, default=None, help="e2e/dist: first N pairs")
     parser.add_argument("--weights", default=None)
     parser.add_argument("--num_workers", type=int, default=1)
