@@ -333,7 +333,9 @@ def main() -> None:
     if sides:
         _print_sides(sides, rows)
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "side_by_side": sides}, indent=1))
+        from casp_hloc.utils import io
+
+        io.write_json(args.json, {"rows": rows, "side_by_side": sides}, indent=1)
     if failed:
         raise SystemExit(f"{failed} of {len(jobs)} runs failed")
 

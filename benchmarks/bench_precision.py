@@ -11,7 +11,6 @@ fraction within 3 / 8 px, the median error, and the mean error vector of the mat
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import cv2
@@ -79,7 +78,9 @@ def main() -> None:
         print(f"| {r['warp']} | {r['matches']} | {100 * r['within_3px']:.0f} % | {100 * r['within_8px']:.0f} % | "
               f"{r['median_px']:.2f} | {r['bias_px']} |")
     if args.json:
-        args.json.write_text(json.dumps(rows, indent=2))
+        from casp_hloc.utils import io
+
+        io.write_json(args.json, rows, indent=2)
 
 
 if __name__ == "__main__":

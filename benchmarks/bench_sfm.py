@@ -42,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 from casp_hloc import colmap, evaluate, reconstruct  # noqa: E402
 from casp_hloc.conf import merge  # noqa: E402
+from casp_hloc.utils import io  # noqa: E402
 from casp_hloc.utils.image import list_images  # noqa: E402
 from colmap_sift import sift_reconstruct  # noqa: E402
 
@@ -287,7 +288,7 @@ def main(argv=None) -> list[dict]:
     for r in rows:
         if r.get("status") != "ok":
             print(f"{r['dataset']} / {r['method']}: {r.get('status')}")
-    (args.outputs / "bench_sfm.json").write_text(json.dumps(rows, indent=2, default=str))
+    io.write_json(args.outputs / "bench_sfm.json", rows, indent=2, default=str)
     return rows
 
 
