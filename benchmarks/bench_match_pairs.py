@@ -29,7 +29,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the synthetic semi-dense generator lives with the tests
 sys.path.insert(0, str(REPO / "benchmarks"))  # hloc_merge, when run from elsewhere
 
-from casp_hloc.utils.cli import DeprecatedAliases  # noqa: E402
+from casp_hloc.utils.cli import add_image_dir  # noqa: E402
 
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
@@ -293,8 +293,7 @@ def main(argv=None):
     parser.add_argument("--matches", type=int, default=2000, help="merge: matches per pair")
     parser.add_argument("--num_images", type=int, default=5000, help="merge: number of images")
     parser.add_argument("--images_n", type=int, default=8, help="precision: number of images")
-    parser.add_argument("--image_dir", "--images", type=Path, action=DeprecatedAliases,
-                        help="e2e/dist: image folder (--images: deprecated)")
+    add_image_dir(parser, "e2e/dist: image folder", required=False)
     parser.add_argument("--max_pairs", type=int, default=None, help="e2e/dist: first N pairs")
     parser.add_argument("--weights", default=None)
     parser.add_argument("--num_workers", type=int, default=1)

@@ -55,7 +55,7 @@ from .conf import fingerprint, merge, parse_overrides
 from .matchers import CasPMatcher
 from .utils import cpu, h5
 from .utils import io
-from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
+from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 from .utils.image import MIN_NETWORK_SIDE, fits_network, network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
@@ -731,9 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="key=value arguments (anywhere on the command line) override conf entries, e.g. "
                "model.threshold=0.3 merge.cell_size=2 batch_size=8. --verbose: tracebacks on "
                "errors.")
-    parser.add_argument("--image_dir", "--images", type=Path, required=True,
-                        action=DeprecatedAliases,
-                        help="image root; pair names are relative to it (--images: deprecated)")
+    add_image_dir(parser, "image root; pair names are relative to it")
     parser.add_argument("--pairs", type=Path, required=True, help="pairs file")
     parser.add_argument("--export_dir", type=Path, help="output folder for default-named files")
     parser.add_argument("--conf", default=DEFAULT_CONF, choices=list(confs),

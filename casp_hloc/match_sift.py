@@ -32,7 +32,7 @@ from tqdm import tqdm
 from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .utils import h5
-from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
+from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 from .utils.image import list_images, read_image
 from .utils.parsers import parse_image_list, parse_pairs
 
@@ -149,8 +149,7 @@ def main(image_dir: Path, features: Path, matches: Path, pairs: Path | None = No
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m casp_hloc.match_sift",
                                      description=__doc__.split("\n")[0])
-    parser.add_argument("--image_dir", "--images", type=Path, required=True,
-                        action=DeprecatedAliases, help="image directory (--images: deprecated)")
+    add_image_dir(parser, "image directory")
     parser.add_argument("--features", type=Path, required=True, help="features h5 to write")
     parser.add_argument("--matches", type=Path, required=True, help="matches h5 to write")
     parser.add_argument("--pairs", type=Path, default=None,

@@ -14,7 +14,7 @@ from pathlib import Path
 from .utils import h5
 from .utils.image import list_images
 from .utils.parsers import parse_image_list, write_pairs
-from .utils.cli import parse_args, run as run_cli_main
+from .utils.cli import print_main, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -82,9 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    out = main(**vars(parse_args(build_parser(), argv)))
-    print(out)
-    return out
+    return print_main(build_parser, main, argv)
 
 
 if __name__ == "__main__":

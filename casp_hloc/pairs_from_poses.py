@@ -21,7 +21,7 @@ import numpy as np
 
 from . import colmap
 from .utils import io
-from .utils.cli import parse_args, run as run_cli_main
+from .utils.cli import print_main, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -100,9 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    out = main(**vars(parse_args(build_parser(), argv)))
-    print(out)
-    return out
+    return print_main(build_parser, main, argv)
 
 
 if __name__ == "__main__":

@@ -49,7 +49,7 @@ from .triangulation import import_features_and_matches, move_model
 from .utils import io, viz
 from .utils.image import list_images
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
-from .utils.cli import DeprecatedAliases, parse_args, run as run_cli_main
+from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
@@ -363,8 +363,7 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m casp_hloc.reconstruct",
                                      description=__doc__.split("\n")[0])
-    parser.add_argument("--image_dir", "--images", type=Path, required=True,
-                        action=DeprecatedAliases, help="image directory (--images: deprecated)")
+    add_image_dir(parser, "image directory")
     parser.add_argument("--outputs", type=Path, required=True, help="output directory")
     parser.add_argument("--pairs", type=Path, default=None,
                         help="pairs file, default: generated (see module docs)")

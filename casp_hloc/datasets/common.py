@@ -240,15 +240,6 @@ def build_variant(generator: str, version: int, variants: Mapping, variant: str,
     return build_cached(target, identity, lambda out: generate(out, params), overwrite=overwrite)
 
 
-def generator_cli(build_parser: Callable, main: Callable[..., Path], argv=None) -> Path:
-    """Run a generator's ``main`` with its parsed flags; print and return the folder."""
-    from ..utils.cli import parse_args
-
-    out = main(**vars(parse_args(build_parser(), argv)))
-    print(out)
-    return out
-
-
 def generated_by(dataset: Path, generator: str) -> bool:
     """True if ``dataset`` is an embedded mini dataset written by ``generator`` (its manifest)."""
     m = read_manifest(dataset)

@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from .aachen import IMAGE_DIRS, MODEL_DIR, QUERY_LISTS
-from .common import (build_variant, default_root, generated_by, generator_cli, generator_parser,
+from .common import (build_variant, default_root, generated_by, generator_parser,
                      overlap_scores, photometric, pose_lines, write_colmap_binary, write_image,
                      write_text)
-from ..utils.cli import run as run_cli_main
+from ..utils.cli import print_main, run as run_cli_main
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.aachen"  # the manifest's generator id (kept: caches stay valid)
@@ -218,7 +218,7 @@ def build_parser():
 
 
 def cli(argv=None):
-    return generator_cli(build_parser, main, argv)
+    return print_main(build_parser, main, argv)
 
 
 if __name__ == "__main__":

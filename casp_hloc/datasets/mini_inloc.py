@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import (build_variant, default_root, generated_by, generator_cli, generator_parser,
+from .common import (build_variant, default_root, generated_by, generator_parser,
                      overlap_scores, photometric, pose_lines, write_image, write_text)
 from .inloc import ALIGNMENT_DIR, CUTOUT_DIR, QUERY_DIR, parse_cutout_name, query_camera
-from ..utils.cli import run as run_cli_main
+from ..utils.cli import print_main, run as run_cli_main
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.inloc"  # the manifest's generator id (kept: caches stay valid)
@@ -187,7 +187,7 @@ def build_parser():
 
 
 def cli(argv=None):
-    return generator_cli(build_parser, main, argv)
+    return print_main(build_parser, main, argv)
 
 
 if __name__ == "__main__":

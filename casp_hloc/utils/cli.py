@@ -5,6 +5,8 @@
   every command.
 * :class:`DeprecatedAliases`: a flag's first option string is its name, the others are old
   spellings still accepted with a deprecation warning.
+* :func:`add_image_dir`: the image-root flag every step spells the same (``--image_dir``).
+* :func:`print_main`: a CLI that runs ``main`` with the parsed flags and prints its output path.
 * :func:`run`: an error ends the command with one line ``error: <message>`` on stderr and exit
   status 1 (the traceback too with ``--verbose``); SIGTERM ends it like Ctrl-C, so that ``finally``
   blocks run (locks are released, worker processes are stopped).
@@ -17,6 +19,7 @@ import re
 import signal
 import sys
 import traceback
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 VERBOSE = "--verbose"
@@ -32,6 +35,20 @@ class DeprecatedAliases(argparse.Action):
         if option_string is not None and option_string != self.option_strings[0]:
             logger.warning("%s is deprecated; use %s", option_string, self.option_strings[0])
         setattr(namespace, self.dest, values)
+
+
+def add_image_dir(parser: argparse.ArgumentParser, help: str, required: bool = True) -> None:
+    """``--image_dir`` (hloc's name for the image root), ``--images`` kept as a deprecated alias."""
+    parser.add_argument("--image_dir", "--images", type=Path, required=required,
+                        action=DeprecatedAliases, help=f"{help} (--images: deprecated)")
+
+
+def print_main(build_parser: Callable[[], argparse.ArgumentParser], main: Callable[..., Any],
+               argv: Sequence[str] | None = None) -> Any:
+    """``main(**flags)``; its result (an output path) is printed and returned."""
+    out = main(**vars(parse_args(build_parser(), argv)))
+    print(out)
+    return out
 
 
 _OVERRIDE = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*=")
