@@ -6,7 +6,7 @@
         [--threads N] [--num_workers W] [--fast]
     python benchmarks/bench_match_pairs.py dist --max_pairs 8   # 1 vs 2 CPU processes (torchrun)
 
-e2e/dist use ../shared/datasets/sacre_coeur/mapping (exhaustive pairs) unless --images is given.
+e2e/dist use ../shared/datasets/sacre_coeur/mapping (exhaustive pairs) unless --image_dir is given.
 Coordinates everywhere: original pixels, pixel centres at integers.
 """
 from __future__ import annotations
@@ -27,6 +27,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))  # the synthetic semi-dense generator lives with the tests
+sys.path.insert(0, str(REPO / "benchmarks"))  # hloc_merge, when run from elsewhere
+
+from casp_hloc.utils.cli import add_image_dir  # noqa: E402
+
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
 
@@ -38,6 +42,7 @@ def machine() -> str:
 # --------------------------------------------------------------------------- precision
 def bench_precision(args):
     from casp_hloc import merge_keypoints as mk
+    from hloc_merge import hloc_merge_fn
     from semidense_synth import make_scene, pair_matches, transfer
 
     rows = []
@@ -53,8 +58,9 @@ def bench_precision(args):
                               ("casp_hloc cell 2, 8192", {"conf": {"cell_size": 2,
                                                                    "max_error": 2.0},
                                                           "max_kps": 8192}),
-                              ("hloc 8px/2px, 8192", {"method": "hloc", "max_kps": 8192}),
-                              ("hloc 8px/2px, no cap", {"method": "hloc"})]:
+                              ("hloc 8px/2px, 8192", {"merge_image_fn": hloc_merge_fn(),
+                                                      "max_kps": 8192}),
+                              ("hloc 8px/2px, no cap", {"merge_image_fn": hloc_merge_fn()})]:
             kps, mt = {}, {}
             t0 = time.time()
             mk.merge(recs, lambda p, s: (raw[p][s], raw[p][2]), scales,
@@ -186,9 +192,9 @@ def _matched_rate(log: str) -> tuple[float, float]:
 
 
 def bench_e2e(args, world_sizes=(1,)):
-    images = Path(args.images or SACRE_COEUR)
+    images = Path(args.image_dir or SACRE_COEUR)
     if not images.is_dir():
-        raise SystemExit(f"{images} not found (give --images)")
+        raise SystemExit(f"{images} not found (give --image_dir)")
     rows = []
     with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
         tmp = Path(tmp)
@@ -196,7 +202,7 @@ def bench_e2e(args, world_sizes=(1,)):
         n = len(pairs.read_text().splitlines())
         for world in world_sizes:
             out = tmp / f"out{world}"
-            base = ["--images", str(images), "--pairs", str(pairs), "--export_dir", str(out),
+            base = ["--image_dir", str(images), "--pairs", str(pairs), "--export_dir", str(out),
                     "--conf", "casp_lite640", *_weights_args(args),
                     f"num_workers={args.num_workers}", f"batch_size={args.batch_size}"]
             if args.fast:
@@ -292,7 +298,7 @@ def main(argv=None):
     parser.add_argument("--matches", type=int, default=2000, help="merge: matches per pair")
     parser.add_argument("--num_images", type=int, default=5000, help="merge: number of images")
     parser.add_argument("--images_n", type=int, default=8, help="precision: number of images")
-    parser.add_argument("--images", type=Path, help="e2e/dist: image folder")
+    add_image_dir(parser, "e2e/dist: image folder", required=False)
     parser.add_argument("--max_pairs", type=int, default=None, help="e2e/dist: first N pairs")
     parser.add_argument("--weights", default=None)
     parser.add_argument("--num_workers", type=int, default=1)

@@ -53,7 +53,9 @@ from .utils import h5
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
-from .utils.localization import log_pnp_threshold, previous_run_done, run_cli, write_outputs
+from .utils.pixels import resized_to_original
+from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
+                                 write_outputs)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -83,7 +85,7 @@ def lift_keypoints(xyz: np.ndarray, keypoints: np.ndarray, image_size: tuple[int
     h, w = xyz.shape[:2]
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     if image_size is not None and tuple(image_size) != (w, h):
-        kp = (kp + 0.5) * np.array([w / image_size[0], h / image_size[1]]) - 0.5
+        kp = resized_to_original(kp, np.array([w / image_size[0], h / image_size[1]]))  # to scan px
     x = np.clip(kp[:, 0], 0, w - 1)
     y = np.clip(kp[:, 1], 0, h - 1)
     x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
@@ -115,7 +117,7 @@ def lift_matches(dataset_dir: Path, retrieval: dict[str, list[str]], ff, fm,
     retrieved it (netvlad40: 14,240 pairs but ~2,000 cutouts of 46 MB each)."""
     by_cutout: dict[str, list[str]] = {}
     for q, retrieved in retrieval.items():
-        if q in ff and h5.KEYPOINTS in ff[q]:
+        if h5.has_keypoints(ff, q):
             for r in retrieved:
                 by_cutout.setdefault(r, []).append(q)
     kp_query: dict[str, np.ndarray] = {}
@@ -265,7 +267,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
         for q, retrieved in tqdm(ret.items(), desc="Localizing", unit="query"):
             log: dict = {"db": retrieved, "PnP_ret": None}
             pairs = [lifted.pop((q, r), {"skipped": "query has no keypoints"}) for r in retrieved]
-            if not (q in ff and h5.KEYPOINTS in ff[q]):
+            if not h5.has_keypoints(ff, q):
                 status = "no_matches"
                 log["error"] = f"query has no keypoints in {features}"
             else:
@@ -276,24 +278,11 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
                 log.update({"camera": cam, "num_matches": corr["num_matches"],
                             "cutouts_used": corr["db"], "cutouts_skipped": corr["skipped"],
                             "keypoints_query": corr["p2d"], "points3D": corr["p3d"]})
-                if corr["num_matches"] == 0:
-                    status = "no_matches"
-                elif len(corr["p2d"]) == 0:
-                    status = "no_3d_points"
-                else:
-                    pnp = colmap.estimate_absolute_pose(
-                        corr["p2d"], corr["p3d"], cam, max_error=conf["ransac"]["max_error"],
-                        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
-                        refine_focal_length=conf["refinement"]["refine_focal_length"],
-                        refine_extra_params=conf["refinement"]["refine_extra_params"])
-                    log["PnP_ret"] = pnp
-                    if pnp is None:
-                        status = "pnp_failed"
-                    elif pnp["num_inliers"] < conf["min_num_inliers"]:
-                        status = "too_few_inliers"
-                    else:
-                        status = "localized"
-                        poses[q] = (pnp["qvec"], pnp["t"])
+                status, pnp = estimate_pose(corr["p2d"], corr["p3d"], cam, corr["num_matches"],
+                                            conf)
+                log["PnP_ret"] = pnp
+                if status == "localized":
+                    poses[q] = (pnp["qvec"], pnp["t"])
             log["status"] = status
             if status != "localized" and conf["fallback"]:
                 fb = _fallback(dataset_dir, retrieved, pairs, cutout_poses, conf["seed"])

@@ -1,7 +1,7 @@
 """Match the pairs of a pairs file with CasP and write hloc features + matches files.
 
-    python -m casp_hloc.match_pairs --images IMAGES --pairs pairs.txt --export_dir outputs/
-    torchrun --nproc_per_node=4 -m casp_hloc.match_pairs --images ... (see pipelines/DISTRIBUTED.md)
+    python -m casp_hloc.match_pairs --image_dir IMAGES --pairs pairs.txt --export_dir outputs/
+    torchrun --nproc_per_node=4 -m casp_hloc.match_pairs --image_dir ... (see pipelines/DISTRIBUTED.md)
 
 Outputs (hloc-compatible, see :mod:`casp_hloc.utils.h5`): ``feats_<output>.h5`` (per image
 ``keypoints`` (K, 2) float32 in original pixels with pixel centres at integers, ``scores``,
@@ -13,7 +13,7 @@ Steps: (1) check every image exists and decodes (all problems listed before any 
 by DataLoader workers while the model runs, raw results appended to a crash-safe store next to
 the matches file (``<matches>.raw/``) and fsync'ed per batch, so a rerun skips finished batches;
 (3) merge the raw matches into per-image keypoints (:mod:`casp_hloc.merge_keypoints`) into
-temporary files that replace the outputs with ``os.replace`` only when complete.
+temporary files that replace the outputs (:func:`casp_hloc.utils.io.replace`) only when complete.
 
 One run owns an output set (features + matches file) from its first read of existing outputs to
 its final rename: ``<output>.lock`` files (``flock``) refuse a second run at once. Existing
@@ -55,8 +55,8 @@ from .conf import fingerprint, merge, parse_overrides
 from .matchers import CasPMatcher
 from .utils import cpu, h5
 from .utils import io
-from .utils.cli import parse_args, run as run_cli_main
-from .utils.image import network_size, read_image
+from .utils.cli import add_image_dir, parse_args, run as run_cli_main
+from .utils.image import MIN_NETWORK_SIDE, fits_network, network_size, read_image
 from .utils.parsers import parse_pairs
 from .utils.raw_matches import RawReader, RawStore
 
@@ -272,8 +272,7 @@ def _read_features(paths: Sequence[Path], names: set[str]) -> dict[str, tuple]:
     for path in paths:
         with h5.open_h5(path) as f:
             for name in sorted(names - set(found)):
-                obj = f.get(name)
-                if isinstance(obj, h5py.Group) and h5.KEYPOINTS in obj:
+                if h5.has_keypoints(f, name):
                     found[name] = (h5.read_keypoints(f, name), h5.read_scores(f, name),
                                    h5.read_image_size(f, name))
     return found
@@ -355,8 +354,7 @@ def _check_outputs_agree(features: Path, matches: Path, pairs, done: set[int]) -
                          f"(features id {fid_m}, that file's: {fid_f}): {hint}")
     names = sorted({n for i in done for n in pairs[i]})
     with h5.open_h5(features) as ff:
-        lacking = [n for n in names if not (isinstance(ff.get(n), h5py.Group)
-                                            and h5.KEYPOINTS in ff[n])]
+        lacking = [n for n in names if not h5.has_keypoints(ff, n)]
     if lacking:
         raise ValueError(f"{matches} holds pairs of {len(lacking)} image(s) that have no keypoints "
                          f"in {features} (e.g. {', '.join(lacking[:5])}): {hint}")
@@ -526,13 +524,14 @@ def _run(conf, pair_list, pairs_path, image_dir, features, matches, features_ref
     # Feed an image with keypoints first (CasP's lattice side), else keep the file order.
     records_order = [(b, a) if (b in has_kps and a not in has_kps) else (a, b) for a, b in todo]
     swapped = [o != p for o, p in zip(records_order, todo)]
-    net = {n: network_size(*sizes[n], matcher.conf["resize_max"], 32, matcher.conf["resize_force"])
-           for n in names}
+    net = {n: network_size(*sizes[n], matcher.conf["resize_max"],
+                           resize_force=matcher.conf["resize_force"]) for n in names}
     bad = [f"{n} ({sizes[n][0]}x{sizes[n][1]} -> {net[n][0]}x{net[n][1]})" for n in names
-           if min(net[n]) < 64 or max(net[n]) > matcher.model.max_side]
+           if not fits_network(net[n], matcher.model.max_side)]
     if bad:
         raise ValueError(f"{len(bad)} image(s) cannot be fed to CasP at resize_max="
-                         f"{matcher.conf['resize_max']} (each network side must be in [64, "
+                         f"{matcher.conf['resize_max']} (each network side must be in "
+                         f"[{MIN_NETWORK_SIDE}, "
                          f"{matcher.model.max_side}]): " + ", ".join(bad[:20]))
     batches = _make_batches(records_order, net, int(conf["batch_size"]))
 
@@ -732,8 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="key=value arguments (anywhere on the command line) override conf entries, e.g. "
                "model.threshold=0.3 merge.cell_size=2 batch_size=8. --verbose: tracebacks on "
                "errors.")
-    parser.add_argument("--images", dest="image_dir", type=Path, required=True,
-                        help="image root; pair names are relative to it")
+    add_image_dir(parser, "image root; pair names are relative to it")
     parser.add_argument("--pairs", type=Path, required=True, help="pairs file")
     parser.add_argument("--export_dir", type=Path, help="output folder for default-named files")
     parser.add_argument("--conf", default=DEFAULT_CONF, choices=list(confs),

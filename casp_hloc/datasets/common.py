@@ -2,7 +2,8 @@
 
 * where the datasets are cached (:func:`default_root`) and how a generated dataset is
   recognised (a ``casp_hloc_mini.json`` manifest written last) and (re)built atomically
-  (:func:`build_cached`: generate into a sibling temp folder, then ``os.replace``);
+  (:func:`build_cached`: generate into a sibling temp folder, then rename it with
+  :func:`casp_hloc.utils.io.replace`);
 * photometric changes for query images (:func:`photometric`);
 * a writer for COLMAP's legacy binary model format (``cameras.bin``, ``images.bin``,
   ``points3D.bin``, as the Aachen v1.1 reference model is distributed), pure numpy/struct.
@@ -19,11 +20,13 @@ import shutil
 import struct
 import time
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from dataclasses import asdict
+from typing import Any, Callable, Mapping, Sequence
 
 import cv2
 import numpy as np
 
+from ..utils import io
 from ..utils.pixels import hloc_to_colmap
 from ..utils.poses import rotmat_to_qvec
 
@@ -84,14 +87,14 @@ def build_cached(target: Path, identity: Mapping, generate: Callable[[Path], dic
     try:
         extras = generate(tmp)
         info = {**dict(identity), **extras, "generation_time_s": round(time.perf_counter() - t0, 2)}
-        (tmp / MANIFEST).write_text(json.dumps(info, indent=2, sort_keys=True))
+        io.write_json(tmp / MANIFEST, info, indent=2, sort_keys=True)
         if target.exists():
             old = target.with_name(f"{target.name}.old-{os.getpid()}")
-            os.replace(target, old)
-            os.replace(tmp, target)
+            io.replace(target, old)
+            io.replace(tmp, target)
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.replace(tmp, target)
+            io.replace(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -223,6 +226,18 @@ def overlap_scores(scene, query_view, query_depth: np.ndarray, views: Sequence,
         return np.zeros(len(views))
     X = backproject(xy, z[keep], query_view.K, query_view.R, query_view.t)
     return np.array([scene.visible(X, v).mean() for v in views])
+
+
+def build_variant(generator: str, version: int, variants: Mapping, variant: str, target: Path,
+                  generate: Callable[[Path, Any], dict], overwrite: bool = False) -> Path:
+    """:func:`build_cached` of ``variants[variant]`` (``generate(folder, params)``) into
+    ``target``, identified by generator id, version, variant name and its parameters."""
+    if variant not in variants:
+        raise ValueError(f"Unknown variant {variant!r}; choose from {list(variants)}")
+    params = variants[variant]
+    identity = {"generator": generator, "version": version, "variant": variant,
+                "params": asdict(params)}
+    return build_cached(target, identity, lambda out: generate(out, params), overwrite=overwrite)
 
 
 def generated_by(dataset: Path, generator: str) -> bool:

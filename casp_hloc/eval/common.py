@@ -5,15 +5,15 @@ All keypoints are in original-image pixels with pixel centres at integers (OpenC
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..utils import io
 from ..utils.image import to_gray_float
+from ..utils.pixels import original_to_resized
 
 
 def auc(errors, thresholds) -> list[float]:
@@ -56,7 +56,9 @@ class SiftMatcher:
             g = cv2.resize(g, (round(g.shape[1] * s), round(g.shape[0] * s)), interpolation=cv2.INTER_AREA)
         kps, desc = self.sift.detectAndCompute(g, None)
         pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
-        pts = (pts + 0.5) / s - 0.5  # back to original pixels (centres at integers)
+        # Back to original pixels: the detector's image is the original scaled by s, i.e. an
+        # "original" whose "resized" version is the image the points are wanted in.
+        pts = original_to_resized(pts, s)
         return pts, desc
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> dict:
@@ -127,12 +129,8 @@ def method_summary(per_pair: list[dict], method, thresholds) -> dict:
 
 def write_result(json_path: Path, result: dict) -> Path:
     """Write an evaluation result as JSON atomically (NaN -> null)."""
-    json_path = Path(json_path)
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = json_path.with_name(json_path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2, default=lambda x: None if x != x else str(x)))
-    os.replace(tmp, json_path)
-    return json_path
+    return io.write_json(json_path, result, indent=2,
+                         default=lambda x: None if x != x else str(x))
 
 
 def result_table(result: dict, columns: list[tuple[str, str, str]]) -> str:

@@ -1,6 +1,7 @@
 """What the localizers (:mod:`casp_hloc.localize_sfm`, :mod:`casp_hloc.localize_inloc`) share:
-query statuses, the check of an earlier run, the outputs beside the poses file
-(``<results>_logs.pkl`` in hloc's layout, ``<results>_summary.json``) and the CLI tail.
+query statuses and the PnP status ladder (:func:`estimate_pose`), the check of an earlier run,
+the outputs beside the poses file (``<results>_logs.pkl`` in hloc's layout,
+``<results>_summary.json``) and the CLI tail.
 
 Fallback poses: a query that cannot be localized still gets a line in the poses file (the
 benchmark servers expect one per query) when the localizer's ``fallback`` is on; the pose is
@@ -12,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import pickle
 import time
 from collections import Counter
@@ -20,7 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import colmap
 from ..conf import merge, parse_overrides, to_json
+from . import io
 from .poses import write_poses
 from .cli import parse_args
 
@@ -28,6 +30,28 @@ logger = logging.getLogger("casp_hloc")
 
 STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
             "too_few_inliers")
+
+
+def estimate_pose(p2d: np.ndarray, p3d: np.ndarray, camera: dict, num_matches: int, conf: dict
+                  ) -> tuple[str, dict | None]:
+    """The status ladder of one query: ``no_matches`` (no 2D-2D match), ``no_3d_points`` (no
+    match reaches a 3D point), ``pnp_failed``, ``too_few_inliers`` (below
+    ``conf["min_num_inliers"]``) or ``localized``; with the PnP result (None before PnP or when
+    it fails). ``conf`` holds the localizer's ``ransac``, ``refinement`` and ``seed`` entries."""
+    if num_matches == 0:
+        return "no_matches", None
+    if len(p2d) == 0:
+        return "no_3d_points", None
+    ret = colmap.estimate_absolute_pose(
+        p2d, p3d, camera, max_error=conf["ransac"]["max_error"],
+        min_inlier_ratio=conf["ransac"]["min_inlier_ratio"], seed=conf["seed"],
+        refine_focal_length=conf["refinement"]["refine_focal_length"],
+        refine_extra_params=conf["refinement"]["refine_extra_params"])
+    if ret is None:
+        return "pnp_failed", None
+    if ret["num_inliers"] < conf["min_num_inliers"]:
+        return "too_few_inliers", ret
+    return "localized", ret
 
 
 THRESHOLD_RANGE = (0.002, 0.03)  # PnP threshold / image size usually chosen (hloc's presets)
@@ -104,19 +128,14 @@ def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: di
                        missing[:3])
     write_poses(results, {**poses, **{q: fb["pose"] for q, fb in fallbacks.items()}},
                 prepend_camera_name=prepend_camera_name)
-    tmp = logs_path.with_name(logs_path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        pickle.dump({"conf": conf, **inputs, "loc": logs}, f)
-    os.replace(tmp, logs_path)
+    io.write_bytes(logs_path, pickle.dumps({"conf": conf, **inputs, "loc": logs}))
     summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
                "num_localized": counts["localized"], "status_counts": {s: counts[s] for s in STATUSES},
                "failed": failed, "num_fallback": len(fallbacks),
                "fallback": {q: fb["source"] for q, fb in sorted(fallbacks.items())},
                "fallback_rule": fallback_rule if fallbacks else None,
                "num_without_pose": len(missing), "time_s": time.perf_counter() - t0}
-    tmp = summary_path.with_name(summary_path.name + ".tmp")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, summary_path)
+    io.write_json(summary_path, summary, indent=2)
     return results
 
 
