@@ -2,14 +2,13 @@
 
 The data order is a pure function of ``(seed, step)``, so a run resumed from a checkpoint (model,
 optimizer, step and RNG states) continues exactly as the uninterrupted run would have.
-Checkpoints are written atomically (tmp + ``os.replace``); ``time_budget`` stops cleanly and saves.
+Checkpoints are written atomically and durably (:mod:`casp_hloc.utils.io`); ``time_budget`` stops cleanly and saves.
 """
 from __future__ import annotations
 
 import json
 import logging
 import math
-import os
 import random
 import signal
 import threading
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 
 from ..conf import fingerprint, merge
+from ..utils import io
 from . import supervision
 from .data import HomographyPairs, MegaDepthPairs, MixedPairs, SyntheticScenePairs, collate, homography_defaults
 from .losses import casp_loss, loss_defaults
@@ -218,9 +218,8 @@ def fp16_state_dict(model: torch.nn.Module) -> dict:
 
 
 def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with io.atomic_path(path) as tmp:  # fsync-ed, then renamed onto path
+        torch.save(obj, tmp)
 
 
 def export(checkpoint: Path, output: Path) -> Path:
