@@ -236,6 +236,89 @@ def export(checkpoint: Path, output: Path) -> Path:
     return output
 
 
+def load_init_weights(model: torch.nn.Module, init_weights: str | Path, conf: dict) -> None:
+    """Load a weights file or weights-table name into ``model`` (fine-tuning start)."""
+    from ..weights import infer_model_name, load_state_dict, resolve_weights
+
+    path, _ = resolve_weights(str(init_weights))
+    sd = load_state_dict(path)
+    held = infer_model_name(sd)
+    if held != conf["model"] and not conf["model_overrides"]:
+        raise ValueError(f"init_weights {path} hold a {held} model, the conf trains "
+                         f"{conf['model']}")
+    model.load_state_dict(sd)
+    logger.info("Initialised the model from %s", path)
+
+
+def resume_state(ckpt_path: Path, conf: dict, model: torch.nn.Module, heads, opt, overwrite: bool,
+                 lr_on_extend: str) -> tuple[int, dict | None]:
+    """Restore model, distillation heads, optimizer and RNG states from ``ckpt_path`` (refusing
+    another conf unless ``overwrite``); returns ``(step, lr segment)`` (see :func:`lr_at`)."""
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    try:  # keys added to the defaults since the checkpoint was written take their defaults
+        old = merge(default_conf, ckpt["conf"])
+    except ValueError:
+        old = dict(ckpt["conf"])
+    old = {k: v for k, v in old.items() if k != "max_steps"}
+    new = {k: v for k, v in conf.items() if k != "max_steps"}
+    if fingerprint(old) != fingerprint(new) and not overwrite:
+        raise ValueError(f"{ckpt_path} was trained with another conf (fingerprint {fingerprint(old)} != "
+                         f"{fingerprint(new)}); pass overwrite=True to continue anyway")
+    model.load_state_dict(ckpt["model"])
+    if heads is not None:
+        heads.load_state_dict(ckpt["distill_heads"])
+    opt.load_state_dict(ckpt["optimizer"])
+    step = int(ckpt["step"])
+    segment = ckpt.get("lr_segment")
+    old_max = int(ckpt["conf"]["max_steps"])
+    if conf["max_steps"] > old_max and step > 0 and lr_on_extend == "continue":
+        stopped_at = lr_at(step - 1, ckpt["conf"], segment)
+        segment = {"start_step": step, "start_lr": stopped_at}
+        logger.info("max_steps %d -> %d: the lr decays from %.3g (where it stopped) to the floor",
+                    old_max, conf["max_steps"], stopped_at)
+    elif lr_on_extend == "restart":  # the conf's warm-up + cosine, also over an earlier extension
+        segment = None
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    np.random.set_state(ckpt["rng"]["numpy"])
+    random.setstate(ckpt["rng"]["python"])
+    logger.info("Resumed %s at step %d", ckpt_path, step)
+    return step, segment
+
+
+def amp_setup(conf: dict, dev: torch.device):
+    """``(autocast dtype or None, GradScaler or None)`` for the device and the conf's AMP keys."""
+    if conf["cpu_amp"] not in (None, "bf16"):
+        raise ValueError(f"cpu_amp must be None or 'bf16', not {conf['cpu_amp']!r}")
+    amp = conf["amp"] if dev.type == "cuda" else conf["cpu_amp"] if dev.type == "cpu" else None
+    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
+    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+    return amp_dtype, scaler
+
+
+def update(loss: torch.Tensor, params, opt, scaler, grad_clip: float, logs: dict, where: str) -> None:
+    """One optimiser step on ``loss`` (gradient clipping, fp16 scaling when ``scaler``); skipped
+    with a message when the loss is not finite or nothing trainable was supervised (e.g. a frozen
+    coarse part and no fine match). Adds ``grad_norm`` to ``logs``."""
+    opt.zero_grad(set_to_none=True)
+    if not torch.isfinite(loss):
+        logger.warning("Non-finite loss at %s; skipping the update", where)
+        return
+    if not loss.requires_grad:
+        logger.debug("No trainable term at %s; skipping the update", where)
+        return
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+    else:
+        loss.backward()
+    logs["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(params, grad_clip))
+    if scaler is not None:
+        scaler.step(opt)
+        scaler.update()
+    else:
+        opt.step()
+
+
 def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None = None,
          time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
          overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
@@ -273,60 +356,20 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     step = 0
     segment = None  # lr schedule segment of an extended run (see lr_at)
     if init_weights is not None and not (resume and ckpt_path.exists()):
-        from ..weights import infer_model_name, load_state_dict, resolve_weights
-
-        path, _ = resolve_weights(str(init_weights))
-        sd = load_state_dict(path)
-        held = infer_model_name(sd)
-        if held != conf["model"] and not conf["model_overrides"]:
-            raise ValueError(f"init_weights {path} hold a {held} model, the conf trains "
-                             f"{conf['model']}")
-        model.load_state_dict(sd)
-        logger.info("Initialised the model from %s", path)
+        load_init_weights(model, init_weights, conf)
     if ckpt_path.exists() and not (resume or overwrite):
         raise FileExistsError(f"{ckpt_path} exists: pass resume=True (--resume) or overwrite=True (--overwrite)")
     if resume and not ckpt_path.exists():
         logger.warning("resume=True but %s does not exist: starting from scratch", ckpt_path)
     if ckpt_path.exists() and resume:
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        try:  # keys added to the defaults since the checkpoint was written take their defaults
-            old = merge(default_conf, ckpt["conf"])
-        except ValueError:
-            old = dict(ckpt["conf"])
-        old = {k: v for k, v in old.items() if k != "max_steps"}
-        new = {k: v for k, v in conf.items() if k != "max_steps"}
-        if fingerprint(old) != fingerprint(new) and not overwrite:
-            raise ValueError(f"{ckpt_path} was trained with another conf (fingerprint {fingerprint(old)} != "
-                             f"{fingerprint(new)}); pass overwrite=True to continue anyway")
-        model.load_state_dict(ckpt["model"])
-        if heads is not None:
-            heads.load_state_dict(ckpt["distill_heads"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        segment = ckpt.get("lr_segment")
-        old_max = int(ckpt["conf"]["max_steps"])
-        if conf["max_steps"] > old_max and step > 0 and lr_on_extend == "continue":
-            stopped_at = lr_at(step - 1, ckpt["conf"], segment)
-            segment = {"start_step": step, "start_lr": stopped_at}
-            logger.info("max_steps %d -> %d: the lr decays from %.3g (where it stopped) to the floor",
-                        old_max, conf["max_steps"], stopped_at)
-        elif lr_on_extend == "restart":  # the conf's warm-up + cosine, also over an earlier extension
-            segment = None
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        np.random.set_state(ckpt["rng"]["numpy"])
-        random.setstate(ckpt["rng"]["python"])
-        logger.info("Resumed %s at step %d", ckpt_path, step)
+        step, segment = resume_state(ckpt_path, conf, model, heads, opt, overwrite, lr_on_extend)
     conf_path.write_text(json.dumps({**conf, "init_weights": None if init_weights is None else str(init_weights)},
                                     indent=2, default=str))
 
     dataset = build_dataset(conf, Path(data_dir), scene_info_dir)
     logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
                 len(dataset), dev, conf["batch_size"], step, conf["max_steps"])
-    if conf["cpu_amp"] not in (None, "bf16"):
-        raise ValueError(f"cpu_amp must be None or 'bf16', not {conf['cpu_amp']!r}")
-    amp = conf["amp"] if dev.type == "cuda" else conf["cpu_amp"] if dev.type == "cpu" else None
-    amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(amp)
-    scaler = torch.amp.GradScaler("cuda") if amp_dtype == torch.float16 else None
+    amp_dtype, scaler = amp_setup(conf, dev)
 
     def save() -> None:
         _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "conf": conf,
@@ -376,24 +419,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             loss, logs = casp_loss(out, spv, conf["loss"])
             if teacher is not None:
                 loss = loss + distillation_loss(teacher, heads, data, out, conf["distill"], logs)
-            opt.zero_grad(set_to_none=True)
-            if not torch.isfinite(loss):
-                logger.warning("Non-finite loss at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
-            elif not loss.requires_grad:  # nothing trainable was supervised (e.g. frozen coarse, no fine match)
-                logger.debug("No trainable term at step %d (%s); skipping the update", step, batch["samples"][0]["name"])
-            else:
-                if scaler is not None:
-                    scaler.scale(loss).backward()
-                    scaler.unscale_(opt)
-                else:
-                    loss.backward()
-                gn = torch.nn.utils.clip_grad_norm_(model.parameters(), conf["grad_clip"])
-                logs["grad_norm"] = float(gn)
-                if scaler is not None:
-                    scaler.step(opt)
-                    scaler.update()
-                else:
-                    opt.step()
+            update(loss, params, opt, scaler, conf["grad_clip"], logs, f"step {step} ({batch['samples'][0]['name']})")
             step += 1
             pbar.update(1)
             logs["time"] = time.time() - t0
