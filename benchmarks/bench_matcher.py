@@ -106,8 +106,6 @@ def state_dict_and_name(args):
 
 def build(variant: str, args, sd, name, device):
     """A model in eval mode for one variant; returns (callable on a data dict, label)."""
-    import torch
-
     from casp_hloc.models.casp import CasP, casp_config
 
     conf = casp_config(name, threshold=args.threshold)

@@ -1,6 +1,5 @@
 """match_pairs integrity: extending outputs, one writer per output set, pair-key collisions,
 durable commits, outputs that must agree, orphaned workers, full disks, damaged inputs, CLI."""
-import json
 import logging
 import os
 import shutil
@@ -10,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
 import h5py
 import numpy as np
 import pytest

@@ -2,7 +2,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from casp_hloc import merge_keypoints as mk
 from semidense_synth import make_scene, pair_matches, transfer
