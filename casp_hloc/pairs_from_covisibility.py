@@ -16,8 +16,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from . import colmap
-from .utils import io
 from .utils.cli import print_main, run as run_cli_main
+from .utils.parsers import write_pairs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -29,7 +29,7 @@ def main(model: Path, output: Path, num_matched: int) -> Path:
     logger.info("Reading the COLMAP model %s...", model)
     rec = colmap.read_model(model)
     covis = colmap.covisibility(rec)
-    lines, lonely = [], 0
+    pairs, lonely = [], 0
     for iid in tqdm(sorted(rec.images, key=lambda i: rec.images[i].name), desc="Covisibility"):
         counts = covis.get(iid, {})
         if not counts:
@@ -37,11 +37,11 @@ def main(model: Path, output: Path, num_matched: int) -> Path:
             continue
         ranked = sorted(counts.items(), key=lambda kv: (-kv[1], rec.images[kv[0]].name))
         name = rec.images[iid].name
-        lines += [f"{name} {rec.images[j].name}\n" for j, _ in ranked[:num_matched]]
+        pairs += [(name, rec.images[j].name) for j, _ in ranked[:num_matched]]
     if lonely:
         logger.warning("%d image(s) share no 3D point with any other image", lonely)
-    logger.info("Found %d pairs.", len(lines))
-    return io.write_text(output, "".join(lines))
+    logger.info("Found %d pairs.", len(pairs))
+    return write_pairs(output, pairs)
 
 
 def build_parser() -> argparse.ArgumentParser:

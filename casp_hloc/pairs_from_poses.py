@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from . import colmap
-from .utils import io
 from .utils.cli import print_main, run as run_cli_main
+from .utils.parsers import write_pairs
 
 logger = logging.getLogger("casp_hloc")
 
@@ -82,7 +82,7 @@ def main(model: Path, output: Path, num_matched: int, max_angle: float = 45.0,
                 counts["images_with_few_neighbours"],
                 f", completed with {counts['pairs_beyond_max_angle']} nearer pairs beyond the "
                 "angle" if counts["pairs_beyond_max_angle"] else "")
-    return io.write_text(output, "".join(f"{a} {b}\n" for a, b in pairs))
+    return write_pairs(output, pairs)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -111,6 +111,19 @@ def _run_cli(args, **kwargs):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)
 
 
+def kill_once_written(proc, part: Path, timeout: float = 300.0) -> None:
+    """SIGKILL ``proc`` as soon as its first raw record is on disk in ``part``; the run must not
+    have ended by itself before that."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        if part.exists() and part.stat().st_size > 0:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+
+
 def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
     root, pairs, feats, matches = scene
     out = tmp_path / "out"
@@ -119,14 +132,7 @@ def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
             "num_threads=2"]  # as the reference run (see the scene fixture)
     proc = _run_cli(args)
     part = out / (matches.name + ".raw") / "part-00000.bin"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if part.exists() and part.stat().st_size > 0:
-            break
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    kill_once_written(proc, part)
     assert not (out / feats.name).exists() and not (out / matches.name).exists()
     logging.getLogger("casp_hloc").addHandler(caplog.handler)
     try:

@@ -18,7 +18,7 @@ from casp_hloc import merge_keypoints as mk
 from casp_hloc.utils import cli, h5, io
 from casp_hloc.utils.parsers import parse_pairs
 from hloc_reader import get_keypoints, get_matches
-from test_match_pairs import OVERRIDES, REPO, _run_cli, small_conf, write_images
+from test_match_pairs import OVERRIDES, REPO, _run_cli, kill_once_written, small_conf, write_images
 
 P1 = "a.jpg b.jpg\na.jpg sub/c.png\n"
 P2 = "b.jpg sub/c.png\n"  # both images already have keypoints after P1
@@ -84,14 +84,7 @@ def test_kill9_during_extension_then_resume_is_identical(extended, tmp_path):
             "--weights", "random", *OVERRIDES, "num_workers=0"]
     proc = _run_cli(args)
     part = out / "matches-casp_sfm_p2.h5.raw" / "part-00000.bin"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if part.exists() and part.stat().st_size > 0:
-            break
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    kill_once_written(proc, part)
     assert (out / f1_saved.name).read_bytes() == f1_saved.read_bytes()  # untouched so far
     # resume and an uninterrupted reference run in processes like the killed one (raw matches are
     # bit-identical at equal thread counts)
