@@ -395,3 +395,82 @@ def test_fast_mode_channels_last_option(warped_pair, exact_shipped):
     assert m.model.low_level_encoder.conv.weight.is_contiguous(memory_format=torch.channels_last)
     agree = match_agreement(exact_shipped.match(*warped_pair), m.match(*warped_pair))
     assert agree["within_1"] >= 0.99, agree
+
+
+def _fine_inputs(dims, n, h, w, m, seed):
+    """Random (x2, x4, x8) maps of an h x w image batch and m sorted (batch, token) pairs that
+    include the four corner tokens (windows reaching over every border)."""
+    g = torch.Generator().manual_seed(seed)
+    c2, c4, c8 = dims
+    feats = [torch.randn(n, c, h // s, w // s, generator=g) for c, s in ((c2, 2), (c4, 4), (c8, 8))]
+    h8, w8 = h // 8, w // 8
+    corners = torch.tensor([0, w8 - 1, (h8 - 1) * w8, h8 * w8 - 1])
+    tokens = torch.cat([corners, torch.randint(0, h8 * w8, (m - 4,), generator=g)])
+    batch = torch.randint(0, n, (m,), generator=g)
+    batch, order = batch.sort(stable=True)
+    return feats, batch, tokens[order]
+
+
+@pytest.mark.parametrize("dims,n,h,w,m", [((64, 64, 128), 1, 96, 160, 12),
+                                          ((16, 24, 32), 2, 64, 96, 30),
+                                          ((8, 8, 16), 1, 32, 64, 5)])
+def test_sparse_fine_fusion_equals_dense_windows(dims, n, h, w, m):
+    """The fusion evaluated only around the match windows gives the dense windows (float
+    summation order aside), borders and batches included; unmatched images are never read."""
+    from casp_hloc.models.casp.fine_matching import FinePreprocess, SparseFusion
+
+    pre = FinePreprocess(list(dims)).eval()
+    _randomize_batchnorm(pre, seed=1)
+    feats, batch, tokens = _fine_inputs(dims, n, h, w, m, seed=2)
+    with torch.no_grad():
+        dense = pre._fuse_and_crop(feats, batch, tokens, None)
+        sparse = SparseFusion(pre, feats, batch, tokens)
+        assert 0 < sparse.fraction < 1
+        windows = sparse.windows()
+    assert windows.shape == dense.shape == (m, dims[0], 5, 5)
+    assert dense.abs().max() > 0.5
+    torch.testing.assert_close(windows, dense, atol=2e-5, rtol=1e-5)
+    # the windows of border tokens really reach outside the map (zeros there)
+    assert (windows[:4] == 0).all(dim=1).any()
+
+
+def test_sparse_fine_fusion_is_used_only_when_it_pays(monkeypatch):
+    """FinePreprocess.sparse: sparse windows for few matches, the dense path when the windows
+    cover most of the map, and always the dense path in training."""
+    from casp_hloc.models.casp import fine_matching
+    from casp_hloc.models.casp.fine_matching import FinePreprocess
+
+    dims = (16, 24, 32)
+    pre = FinePreprocess(list(dims)).eval()
+    pre.sparse = True
+    calls = []
+    real = fine_matching.SparseFusion.windows
+    monkeypatch.setattr(fine_matching.SparseFusion, "windows",
+                        lambda self: calls.append(self.fraction) or real(self))
+    few = _fine_inputs(dims, 1, 128, 128, 6, seed=3)
+    everything = (few[0], torch.zeros(256, dtype=torch.long), torch.arange(256))
+    with torch.no_grad():
+        pre._fuse_and_crop(*few, None)
+        assert len(calls) == 1 and calls[0] < pre.sparse_max_fraction
+        dense_all = pre._fuse_and_crop(*everything, None)
+        assert len(calls) == 1                  # every token matched: dense
+        pre.sparse = False
+        assert torch.equal(dense_all, pre._fuse_and_crop(*everything, None))
+    pre.sparse = True
+    pre.train()
+    pre._fuse_and_crop(*few, None)
+    assert len(calls) == 1
+
+
+def test_fast_mode_sparse_fine_alone_keeps_the_matches(warped_pair, exact_shipped):
+    """fast(bf16/fuse/sdpa off, sparse_fine on) changes only the fine windows' summation order:
+    the same coarse matches, points within 1e-3 px of the exact mode."""
+    m = CasPMatcher(resize_max=320)
+    m.model.fast(bf16=False, fuse=False, sdpa=False)
+    assert m.model.fine_preprocess.sparse
+    ref = exact_shipped.match(*warped_pair)
+    out = m.match(*warped_pair)
+    np.testing.assert_array_equal(out["keypoints0"], ref["keypoints0"])
+    np.testing.assert_allclose(out["keypoints1"], ref["keypoints1"], atol=1e-3)
+    m.model.fast(False)
+    assert not m.model.fine_preprocess.sparse

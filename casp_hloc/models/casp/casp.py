@@ -12,7 +12,8 @@ dense L8 x L8 scatter, RSCA keys / values projected per cell before gathering, d
 gathering instead of a full unfold, no FineHomo zero padding, the rescaled positional table cached
 per size, full-resolution stages run image by image above ``chunk_pixels``, zero matches return
 empty tensors (the official code crashes), no mask / padding path. Optional, not bit-exact:
-``fast()`` (fused RepVGG branches, SDPA attention, bf16 autocast on CPUs with native bf16),
+``fast()`` (fused RepVGG branches, SDPA attention, the fine fusion computed only around the
+match windows, bf16 autocast on CPUs with native bf16),
 or each alone (``fuse_repvgg()``, ``use_sdpa(True)``).
 """
 from __future__ import annotations
@@ -130,12 +131,15 @@ class CasP(nn.Module):
         return self
 
     def fast(self, enabled: bool = True, *, bf16: bool | None = None, sdpa: bool = True,
-             fuse: bool = True, channels_last: bool = False, compile: bool = False,
+             fuse: bool = True, sparse_fine: bool = True, channels_last: bool = False,
+             compile: bool = False,
              bf16_stages: tuple[str, ...] = BF16_STAGES) -> "CasP":
         """Inference speed-ups that change the results slightly (not bit-exact); returns self.
 
         fuse: fold the RepVGG branches into one conv each. sdpa: fused attention kernels in the
-        1/16 attention blocks. bf16: bfloat16 autocast of the ``bf16_stages`` (child module
+        1/16 attention blocks. sparse_fine: the fine fusion evaluated only where the match
+        windows read it (:class:`~.fine_matching.SparseFusion`; dense when the windows cover
+        more than half of the 1/2 map). bf16: bfloat16 autocast of the ``bf16_stages`` (child module
         names) for CPU inputs; None = when the CPU has AMX-BF16 / AVX512-BF16
         (:func:`casp_hloc.utils.cpu.has_fast_bf16`). The default stages are those whose bf16
         rounding keeps the matches (RSCA, fine fusion, homography CNN); the 1/16 top-k, the 1/8
@@ -151,6 +155,7 @@ class CasP(nn.Module):
                 if isinstance(m, RepVGGBlock):
                     m.unfuse()
             self.use_sdpa(False)
+            self.fine_preprocess.sparse = False
             self.autocast_dtype, self.autocast_stages = None, ()
             self.coarse_matching.decisions_full_precision = False
             if self.channels_last:
@@ -162,6 +167,7 @@ class CasP(nn.Module):
         if fuse:
             self.fuse_repvgg()
         self.use_sdpa(sdpa)
+        self.fine_preprocess.sparse = bool(sparse_fine)
         use_bf16 = has_fast_bf16() if bf16 is None else bool(bf16)
         unknown = set(bf16_stages) - {n for n, _ in self.named_children()}
         if unknown:
@@ -219,10 +225,12 @@ class CasP(nn.Module):
 
     def encode(self, image0: torch.Tensor, image1: torch.Tensor):
         """Low-level maps of both images: [(x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)]. Equal sizes
-        run as one batch of 2N images, in calls of :meth:`images_per_call` images."""
-        if image0.shape == image1.shape:
+        run as one batch of 2N images when that fits :meth:`images_per_call`, else each side in
+        calls of that many images (the per-image results are the same)."""
+        n = image0.shape[0]
+        if image0.shape == image1.shape and (self.images_per_call(*image0.shape[2:]) or 2 * n) >= 2 * n:
             with self._autocast("low_level_encoder", image0):
-                feats = self._encode_chunked(torch.cat([image0, image1]))
+                feats = self.low_level_encoder(torch.cat([image0, image1]))
             return [f.chunk(2) for f in feats]
         with self._autocast("low_level_encoder", image0):
             f0, f1 = self._encode_chunked(image0), self._encode_chunked(image1)

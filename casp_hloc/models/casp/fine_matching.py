@@ -17,7 +17,12 @@ def conv_block(cin: int, cmid: int, cout: int) -> nn.Sequential:
 
 
 class FinePreprocess(nn.Module):
-    """Fuse (1/8 RSCA, 1/4, 1/2) maps into a 1/2 map and crop one 5x5 window per match."""
+    """Fuse (1/8 RSCA, 1/4, 1/2) maps into a 1/2 map and crop one 5x5 window per match.
+
+    ``sparse = True`` (inference only, set by ``CasP.fast()``): compute the fusion only at the
+    positions that the match windows depend on (:class:`SparseFusion`) when they cover at most
+    ``sparse_max_fraction`` of the 1/2 map; the windows equal the dense ones up to float
+    summation order."""
 
     def __init__(self, dim_list: list[int], window_size: int = 5, stride: int = 4,
                  padding: int = 2):
@@ -27,6 +32,8 @@ class FinePreprocess(nn.Module):
         self.projs = nn.ModuleList([nn.Conv2d(c2, c4, 1, bias=False), nn.Conv2d(c4, c8, 1, bias=False),
                                     nn.Conv2d(c8, c8, 1, bias=False)])
         self.fusions = nn.ModuleList([conv_block(c4, c4, c2), conv_block(c8, c8, c4)])
+        self.sparse = False
+        self.sparse_max_fraction = 0.5
 
     def fuse(self, x2: torch.Tensor, x4: torch.Tensor, x8: torch.Tensor) -> torch.Tensor:
         def up(t):
@@ -73,6 +80,10 @@ class FinePreprocess(nn.Module):
 
     def _fuse_and_crop(self, feats: list[torch.Tensor], batch: torch.Tensor, tokens: torch.Tensor,
                        images_per_call: int | None) -> torch.Tensor:
+        if self.sparse and not self.training:
+            sparse = SparseFusion(self, feats, batch, tokens)
+            if sparse.fraction <= self.sparse_max_fraction:
+                return sparse.windows()
         n = feats[0].shape[0]
         step = n if images_per_call is None else max(1, images_per_call)
         if step >= n:
@@ -87,6 +98,163 @@ class FinePreprocess(nn.Module):
                 wins = part.new_empty((len(batch),) + part.shape[1:])
             wins[sel] = part
         return wins
+
+
+class SparseFusion:
+    """The fusion of :class:`FinePreprocess` evaluated only where the match windows need it.
+
+    Each 3x3 convolution is computed at the positions its consumer reads (the windows, then one
+    pixel of halo per convolution, then the bilinear up-sampling's source pixels one level down),
+    as a gather of 3x3 neighbourhoods and one matmul. Values live in compact (K, C) tables with a
+    per-level index map (-1 = not computed; out-of-map neighbours read a zero row, which is the
+    convolutions' zero padding). Positions outside the map are never computed, so the results
+    equal the dense path's up to summation order.
+    """
+
+    def __init__(self, pre: FinePreprocess, feats: list[torch.Tensor], batch: torch.Tensor,
+                 tokens: torch.Tensor):
+        self.pre = pre
+        self.x2, self.x4, self.x8 = feats
+        self.batch, self.tokens = batch, tokens
+        n, _, h2, w2 = self.x2.shape
+        k, p, s = pre.window_size, pre.padding, pre.stride
+        w8 = w2 // s
+        off = torch.arange(k, device=tokens.device) - p
+        self.rows = (s * (tokens // w8))[:, None] + off                # (M, 5) 1/2-map rows
+        self.cols = (s * (tokens % w8))[:, None] + off
+        out2 = torch.zeros(n, h2, w2, dtype=torch.bool, device=tokens.device)
+        r = self.rows.clamp(0, h2 - 1)[:, :, None].expand(-1, -1, k)
+        c = self.cols.clamp(0, w2 - 1)[:, None, :].expand(-1, k, -1)
+        out2[batch[:, None, None].expand(-1, k, k), r, c] = True
+        self.out2 = out2
+        self.mid2 = dilate(out2)
+        self.in2 = dilate(self.mid2)
+        self.fraction = float(self.in2.float().mean()) if out2.numel() else 1.0
+
+    def windows(self) -> torch.Tensor:
+        """(M, C2, 5, 5) windows of the fused 1/2 map (zero outside the map, as crop())."""
+        pre = self.pre
+        h2, w2 = self.x2.shape[2:]
+        h4, w4 = self.x4.shape[2:]
+        # positions of the 1/4 output that the 1/2 up-sampling reads
+        b2, y2, x2 = self.in2.nonzero(as_tuple=True)
+        (y4a, y4b, fy), (x4a, x4b, fx) = upsample_sources(y2, h2, h4), upsample_sources(x2, w2, w4)
+        out4 = torch.zeros(self.x4.shape[0], h4, w4, dtype=torch.bool, device=y2.device)
+        for yy in (y4a, y4b):
+            for xx in (x4a, x4b):
+                out4[b2, yy, xx] = True
+        mid4 = dilate(out4)
+        in4 = dilate(mid4)
+        # 1/4 level: z4 = proj1(x4) + up(proj2(x8)) at in4, then the conv block down to out4
+        y8 = pre.projs[2](self.x8)
+        b4, yi, xi = in4.nonzero(as_tuple=True)
+        z4 = pointwise(pre.projs[1], self.x4[b4, :, yi, xi])
+        z4 = z4 + bilinear_at(y8, b4, upsample_sources(yi, h4, y8.shape[2]),
+                              upsample_sources(xi, w4, y8.shape[3]))
+        y4, idx4 = self._block(pre.fusions[1], in4, z4, mid4, out4)
+        # 1/2 level: z2 = proj0(x2) + up(y4) at in2, then the conv block down to the windows
+        z2 = pointwise(pre.projs[0], self.x2[b2, :, y2, x2])
+        y4map = SparseMap(idx4, y4)
+        z2 = z2 + y4map.bilinear(b2, (y4a, y4b, fy), (x4a, x4b, fx))
+        y2v, idx2 = self._block(pre.fusions[0], self.in2, z2, self.mid2, self.out2)
+        # windows: gather, zero outside the map
+        k = pre.window_size
+        inside = (((self.rows >= 0) & (self.rows < h2))[:, :, None]
+                  & ((self.cols >= 0) & (self.cols < w2))[:, None, :])
+        rows = self.rows.clamp(0, h2 - 1)[:, :, None].expand(-1, -1, k)
+        cols = self.cols.clamp(0, w2 - 1)[:, None, :].expand(-1, k, -1)
+        pos = idx2[self.batch[:, None, None].expand(-1, k, k), rows, cols]      # (M, 5, 5)
+        win = y2v[pos]                                                        # (M, 5, 5, C2)
+        win = torch.where(inside[..., None], win, win.new_zeros(()))
+        return win.permute(0, 3, 1, 2).contiguous()
+
+    @staticmethod
+    def _block(block: nn.Sequential, where_in: torch.Tensor, z: torch.Tensor,
+               where_mid: torch.Tensor, where_out: torch.Tensor):
+        """conv -> BN -> LeakyReLU -> conv of conv_block on compact values z (at where_in) ->
+        (values at where_out, index map of where_out)."""
+        src = SparseMap.from_mask(where_in, z)
+        mid = src.conv3x3(block[0], where_mid)
+        mid = F.leaky_relu(F.batch_norm(mid, block[1].running_mean, block[1].running_var,
+                                        block[1].weight, block[1].bias, False, 0.0, block[1].eps),
+                           block[2].negative_slope)
+        out = SparseMap.from_mask(where_mid, mid).conv3x3(block[3], where_out)
+        return out, SparseMap.index_of(where_out)
+
+
+class SparseMap:
+    """Compact values (K, C) of a (N, H, W) map at the positions where ``index >= 0``."""
+
+    def __init__(self, index: torch.Tensor, values: torch.Tensor):
+        self.index, self.values = index, values
+
+    @staticmethod
+    def index_of(mask: torch.Tensor) -> torch.Tensor:
+        index = torch.full(mask.shape, -1, dtype=torch.long, device=mask.device)
+        index[mask] = torch.arange(int(mask.sum()), device=mask.device)
+        return index
+
+    @classmethod
+    def from_mask(cls, mask: torch.Tensor, values: torch.Tensor) -> "SparseMap":
+        return cls(cls.index_of(mask), values)
+
+    def conv3x3(self, conv: nn.Conv2d, where: torch.Tensor) -> torch.Tensor:
+        """conv (3x3, stride 1, zero padding 1) evaluated at the positions of mask ``where``
+        (every in-map neighbour of which must be stored) -> (K_where, C_out)."""
+        n, h, w = where.shape
+        b, y, x = where.nonzero(as_tuple=True)
+        padded = F.pad(self.index, (1, 1, 1, 1), value=-1)              # (N, H+2, W+2)
+        d = torch.arange(3, device=y.device)
+        nb = padded[b[:, None, None], (y[:, None] + d)[:, :, None], (x[:, None] + d)[:, None, :]]
+        table = torch.cat([self.values, self.values.new_zeros(1, self.values.shape[1])])
+        nb = torch.where(nb < 0, len(self.values), nb)                  # the zero row
+        cols = table[nb.reshape(len(b), 9)].reshape(len(b), -1)        # (K, 9*C) y, x, c order
+        weight = conv.weight.permute(0, 2, 3, 1).reshape(conv.out_channels, -1)
+        out = cols @ weight.to(cols.dtype).t()
+        return out if conv.bias is None else out + conv.bias.to(out.dtype)
+
+    def bilinear(self, b: torch.Tensor, ys, xs) -> torch.Tensor:
+        """Bilinear values at (b, source rows/cols from :func:`upsample_sources`) -> (K, C)."""
+        (ya, yb, fy), (xa, xb, fx) = ys, xs
+        v = self.values
+        fy, fx = fy[:, None].to(v.dtype), fx[:, None].to(v.dtype)
+
+        def at(yy, xx):
+            return v[self.index[b, yy, xx]]
+
+        top = at(ya, xa) * (1 - fx) + at(ya, xb) * fx
+        bottom = at(yb, xa) * (1 - fx) + at(yb, xb) * fx
+        return top * (1 - fy) + bottom * fy
+
+
+def dilate(mask: torch.Tensor) -> torch.Tensor:
+    """3x3 dilation of a (N, H, W) boolean mask (the reads of a 3x3 convolution)."""
+    return F.max_pool2d(mask[:, None].float(), 3, 1, 1)[:, 0] > 0
+
+
+def upsample_sources(dst: torch.Tensor, out_size: int, in_size: int):
+    """Source indices and weight of ``F.interpolate(scale_factor=2, align_corners=True)`` along
+    one axis for output positions ``dst`` -> (lower index, upper index, fraction)."""
+    scale = (in_size - 1) / (out_size - 1) if out_size > 1 else 0.0
+    src = dst.to(torch.float32) * scale
+    lo = src.floor().long().clamp(0, in_size - 1)
+    hi = (lo + 1).clamp(max=in_size - 1)
+    return lo, hi, src - lo.to(torch.float32)
+
+
+def bilinear_at(fmap: torch.Tensor, b: torch.Tensor, ys, xs) -> torch.Tensor:
+    """Bilinear samples of a dense (N, C, H, W) map at source rows/cols -> (K, C)."""
+    (ya, yb, fy), (xa, xb, fx) = ys, xs
+    fy, fx = fy[:, None].to(fmap.dtype), fx[:, None].to(fmap.dtype)
+    top = fmap[b, :, ya, xa] * (1 - fx) + fmap[b, :, ya, xb] * fx
+    bottom = fmap[b, :, yb, xa] * (1 - fx) + fmap[b, :, yb, xb] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def pointwise(conv: nn.Conv2d, values: torch.Tensor) -> torch.Tensor:
+    """A 1x1 convolution applied to compact (K, C) values."""
+    out = values @ conv.weight[:, :, 0, 0].to(values.dtype).t()
+    return out if conv.bias is None else out + conv.bias.to(out.dtype)
 
 
 def full_precision(ref: torch.Tensor):
