@@ -474,3 +474,23 @@ def test_fast_mode_sparse_fine_alone_keeps_the_matches(warped_pair, exact_shippe
     np.testing.assert_allclose(out["keypoints1"], ref["keypoints1"], atol=1e-3)
     m.model.fast(False)
     assert not m.model.fine_preprocess.sparse
+
+
+def test_head_split_cell_attention_equals_gathered_attention():
+    """RSCA attention gathered straight into the head-split layout equals multi-head attention
+    over explicitly gathered prior cells (batch of 2, ties of priors included)."""
+    from casp_hloc.models.casp.coarse_matching import cell_attention, gather_cells, split_heads
+    from casp_hloc.models.casp.interaction import attention
+
+    g = torch.Generator().manual_seed(0)
+    n, l0, l1, k, c, heads = 2, 12, 9, 3, 32, 4
+    q, kc, vc = (torch.randn(n, l, 4, c, generator=g) for l in (l0, l1, l1))
+    priors = torch.randint(0, l1, (n, l0, k), generator=g)
+    priors[0, 0] = 5                                   # one cell naming the same prior k times
+    ref = attention(q, gather_cells(kc, priors), gather_cells(vc, priors), heads)
+    out = cell_attention(*(split_heads(t, heads) for t in (q, kc, vc)), priors)
+    out = out.permute(0, 2, 3, 1, 4).reshape(n, l0, 4, c)
+    torch.testing.assert_close(out, ref, atol=1e-6, rtol=1e-6)
+    # gather_cells itself: cell (b, l) rank r member m is cells[b, priors[b, l, r], m]
+    cells = gather_cells(kc, priors)
+    assert torch.equal(cells[1, 4, 4 * 2 + 3], kc[1, priors[1, 4, 2], 3])

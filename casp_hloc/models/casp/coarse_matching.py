@@ -16,7 +16,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from .fine_matching import full_precision
-from .interaction import attention
 
 
 def patchify(x: torch.Tensor) -> torch.Tensor:
@@ -41,11 +40,34 @@ def cells_to_raster(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
 
 
 def gather_cells(cells: torch.Tensor, priors: torch.Tensor) -> torch.Tensor:
-    """cells (n, L16', 4, C), priors (n, L16, k) -> (n, L16, 4k, C) ordered (prior rank, member)."""
+    """cells (n, L16', 4, C), priors (n, L16, k) -> (n, L16, 4k, C) ordered (prior rank, member).
+    Whole cells are copied by index (one index per cell, not one per element)."""
     n, l, k = priors.shape
-    c = cells.shape[-1]
-    idx = priors.reshape(n, l * k, 1, 1).expand(-1, -1, 4, c)
-    return torch.gather(cells, 1, idx).reshape(n, l, 4 * k, c)
+    rows = (priors + cells.shape[1] * torch.arange(n, device=priors.device)[:, None, None])
+    out = cells.flatten(0, 1).index_select(0, rows.flatten())        # (n*L16*k, 4, C)
+    return out.reshape(n, l, 4 * k, cells.shape[-1])
+
+
+def split_heads(cells: torch.Tensor, num_heads: int) -> torch.Tensor:
+    """(n, L, 4, C) -> (n, heads, L, 4, C/heads), contiguous."""
+    n, l, m, c = cells.shape
+    return cells.reshape(n, l, m, num_heads, c // num_heads).permute(0, 3, 1, 2, 4).contiguous()
+
+
+def cell_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, priors: torch.Tensor
+                   ) -> torch.Tensor:
+    """Head-split region attention: q (n, h, L, 4, d) attends, per cell, to the 4k tokens of
+    the prior cells of k / v (n, h, L', 4, d) -> (n, h, L, 4, d). The keys and values are
+    gathered straight into the head-split layout, so no gathered copy is re-laid out."""
+    n, h, _, _, d = k.shape
+    l, kk = priors.shape[1:]
+
+    def gather(t):  # (n, h, L', 4, d) -> (n, h, L, 4k, d), one index per cell
+        return torch.stack([t[i].index_select(1, priors[i].flatten()) for i in range(n)]
+                           ).reshape(n, h, l, 4 * kk, d)
+
+    kg, vg = gather(k), gather(v)
+    return torch.softmax((q * d ** -0.5) @ kg.transpose(-1, -2), dim=-1) @ vg
 
 
 def prior_candidates(priors: torch.Tensor, w16_other: int) -> torch.Tensor:
@@ -79,16 +101,18 @@ class RegionSelectiveBlock(nn.Module):
                 w: int) -> torch.Tensor:
         """x (n, L16, 4, C) cells attend to the cells of ``other`` (n, L16', 4, C) named by
         ``priors`` (n, L16, k) -> (n, L16, 4, C)."""
-        kc, vc, q = self.k_proj(other), self.v_proj(other), self.q_proj(x)
-        n, l, _, c = q.shape
+        heads = self.num_heads
+        kc, vc = split_heads(self.k_proj(other), heads), split_heads(self.v_proj(other), heads)
+        q = split_heads(self.q_proj(x), heads)                         # (n, h, L16, 4, d)
+        n, _, l, _, d = q.shape
+        c = heads * d
         step = max(1, self.gathered_elements // (4 * priors.shape[-1] * c))
         parts = []
         for s in range(0, l, step):  # cells are independent: bounded memory, same results
-            p = priors[:, s:s + step]
-            parts.append(attention(q[:, s:s + step], gather_cells(kc, p), gather_cells(vc, p),
-                                   self.num_heads))
-        msg = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+            parts.append(cell_attention(q[:, :, s:s + step], kc, vc, priors[:, s:s + step]))
+        msg = parts[0] if len(parts) == 1 else torch.cat(parts, dim=2)
         del parts, kc, vc, q
+        msg = msg.permute(0, 2, 3, 1, 4).reshape(n, l, 4, c)
         m = self.norm1(self.out_proj(msg))
         t = unpatchify(torch.cat([x, m], dim=-1), h, w)
         del m
