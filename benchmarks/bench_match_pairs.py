@@ -228,8 +228,9 @@ def bench_e2e(args, world_sizes=(1,)):
         fwd = _forward_rate(images, pairs, args, max(1, args.threads or os.cpu_count()))
     print(f"\nmatch_pairs end to end ({machine()}), lite 640, {n} exhaustive pairs of {images}, "
           f"num_workers={args.num_workers}, batch_size={args.batch_size}, fast={args.fast}")
-    print(f"forward only (same process kind, {fwd['threads']} threads, first pairs, median of "
-          f"{fwd['runs']}): {fwd['pairs_per_s']:.3f} pairs/s")
+    print(f"forward only (same pairs in the same {fwd['batches']} batches, decoding excluded, "
+          f"{fwd['threads']} threads, median of {fwd['runs']} passes): "
+          f"{fwd['pairs_per_s']:.3f} pairs/s")
     print(f"{'procs':>5} | {'threads':>7} | {'pairs':>5} | {'wall':>7} | {'pairs/s (wall)':>14} | "
           f"{'pairs/s (matching loop)':>23} | {'loop / forward':>14} | matches/pair (hloc reader)")
     for r in rows:
@@ -239,14 +240,15 @@ def bench_e2e(args, world_sizes=(1,)):
 
 def _forward_child(images: str, pairs: str, weights: list, threads: int, fast: bool,
                    batch_size: int, runs: int) -> dict:
-    """Median time of ``match_prepared`` on the first pairs (decoding excluded): the rate the
-    end-to-end loop is compared with."""
+    """``match_prepared`` over the same batches as match_pairs makes of these pairs (grouped by
+    network size, decoding excluded): the forward rate the end-to-end loop is compared with.
+    One warm-up forward per batch shape, then ``runs`` timed passes; the median pass counts."""
     import statistics
 
     import torch
 
     from casp_hloc.conf import parse_overrides
-    from casp_hloc.match_pairs import confs
+    from casp_hloc.match_pairs import _make_batches, confs
     from casp_hloc.matchers import CasPMatcher
     from casp_hloc.utils.image import read_image
     from casp_hloc.utils.parsers import parse_pairs
@@ -261,21 +263,26 @@ def _forward_child(images: str, pairs: str, weights: list, threads: int, fast: b
             w = item
     conf["fast"] = fast
     m = CasPMatcher(w, device="cpu", **conf)
-    batch = []  # the first pairs whose network sizes agree (a forward batches only equal sizes)
-    for a, b in parse_pairs(Path(pairs)):
-        item = (*m.prepare(read_image(Path(images) / a, grayscale=True)),
-                *m.prepare(read_image(Path(images) / b, grayscale=True)))
-        if not batch or (item[0].shape, item[2].shape) == (batch[0][0].shape, batch[0][2].shape):
-            batch.append(item)
-        if len(batch) == batch_size:
-            break
-    m.match_prepared(batch)
-    times = []
+    pair_list = parse_pairs(Path(pairs))
+    prepared = {n: m.prepare(read_image(Path(images) / n, grayscale=True))
+                for n in sorted({n for p in pair_list for n in p})}
+    net = {n: (v[0].shape[1], v[0].shape[0]) for n, v in prepared.items()}
+    batches = [[(*prepared[pair_list[i][0]], *prepared[pair_list[i][1]]) for i in b]
+               for b in _make_batches(pair_list, net, batch_size)]
+    seen = set()
+    for b in batches:  # warm-up: the first forward of each input shape
+        key = (len(b), b[0][0].shape, b[0][2].shape)
+        if key not in seen:
+            seen.add(key)
+            m.match_prepared(b)
+    passes = []
     for _ in range(runs):
         t = time.perf_counter()
-        m.match_prepared(batch)
-        times.append(time.perf_counter() - t)
-    return {"pairs_per_s": len(batch) / statistics.median(times), "threads": threads, "runs": runs}
+        for b in batches:
+            m.match_prepared(b)
+        passes.append(time.perf_counter() - t)
+    return {"pairs_per_s": len(pair_list) / statistics.median(passes), "threads": threads,
+            "runs": runs, "batches": len(batches)}
 
 
 def _forward_rate(images: Path, pairs: Path, args, threads: int) -> dict:
@@ -283,7 +290,7 @@ def _forward_rate(images: Path, pairs: Path, args, threads: int) -> dict:
             "from bench_match_pairs import _forward_child; "
             "print('RESULT', json.dumps(_forward_child(%r, %r, %r, %d, %r, %d, %d)))"
             % (str(REPO), str(Path(__file__).parent), str(images), str(pairs), _weights_args(args),
-               threads, bool(args.fast), args.batch_size, 3))
+               threads, bool(args.fast), args.batch_size, args.forward_runs))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
     if proc.returncode != 0:
@@ -305,6 +312,8 @@ def main(argv=None):
     parser.add_argument("--batch_size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (total)")
     parser.add_argument("--fast", action="store_true", help="e2e/dist: model.fast=True")
+    parser.add_argument("--forward_runs", type=int, default=1,
+                        help="e2e: timed passes over all batches for the forward rate")
     parser.add_argument("--reverse", action="store_true", help="dist: run 2 processes first")
     parser.add_argument("--tmp", default=None, help="scratch folder")
     args = parser.parse_args(argv)

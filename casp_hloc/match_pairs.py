@@ -34,6 +34,8 @@ import functools
 import hashlib
 import json
 import logging
+import multiprocessing
+import multiprocessing.context
 import os
 import shutil
 import signal
@@ -158,21 +160,38 @@ def _worker_init(parent_pid: int, worker_id: int) -> None:
 
 
 def die_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
-    """End this (worker) process when ``parent_pid`` dies, also by SIGKILL: the kernel's
-    parent-death signal on Linux, and a watchdog thread polling the parent pid everywhere."""
+    """End this (worker) process when ``parent_pid`` (the matching process) dies, also by
+    SIGKILL: the kernel's parent-death signal on Linux, and a watchdog thread everywhere. Under
+    "forkserver" the direct parent is the fork server (which exits with the matching process);
+    the watchdog checks both the direct parent and ``parent_pid``."""
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
         except (OSError, AttributeError):
             pass
-    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+    direct = os.getppid()
+
+    def orphaned() -> bool:
+        if os.getppid() != direct:        # the direct parent died (we were re-parented)
+            return True
+        if direct == parent_pid:
+            return False
+        try:
+            os.kill(parent_pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            pass
+        return False
+
+    if direct == 1 or orphaned():  # the parent died before the signal was armed
         os._exit(1)
 
     def watch():
         while True:
             time.sleep(poll_s)
-            if os.getppid() != parent_pid:
+            if orphaned():
                 os._exit(1)
 
     threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
@@ -218,13 +237,24 @@ class _BatchDataset(torch.utils.data.Dataset):
         return items
 
 
+def worker_context() -> multiprocessing.context.BaseContext:
+    """Start method of the DataLoader workers: "forkserver" where available (one server process,
+    started once and preloaded with this module, forks every later worker in milliseconds;
+    the server never ran OpenMP / OpenCV threads, so forking it is safe), else "spawn"
+    (forking the matching process itself can deadlock in OpenCV's / OpenMP's thread pools,
+    and CUDA forbids it). Workers only need numpy + cv2."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["casp_hloc.match_pairs"])
+    return ctx
+
+
 def _loader(dataset, num_workers: int):
-    # "spawn": forked workers can deadlock in OpenCV's / OpenMP's thread pools when the parent
-    # already used them (and CUDA forbids fork); workers only need numpy + cv2.
     return torch.utils.data.DataLoader(
         dataset, batch_size=None, shuffle=False, num_workers=num_workers, collate_fn=_identity,
         worker_init_fn=functools.partial(_worker_init, os.getpid()) if num_workers else None,
-        multiprocessing_context="spawn" if num_workers else None)
+        multiprocessing_context=worker_context() if num_workers else None)
 
 
 def _preparer(matcher: CasPMatcher):

@@ -67,3 +67,26 @@ def test_has_fast_bf16_reads_the_cpu_flags():
     if info.is_file():
         flags = next(l for l in info.read_text().splitlines() if l.startswith("flags")).split()
         assert value == ("amx_bf16" in flags or "avx512_bf16" in flags)
+
+
+class _ParentPid(torch.utils.data.Dataset):
+    def __len__(self):
+        return 1
+
+    def __getitem__(self, i):
+        import os
+
+        return os.getppid()
+
+
+@pytest.mark.skipif("forkserver" not in __import__("multiprocessing").get_all_start_methods(),
+                    reason="no forkserver start method")
+def test_loaders_fork_their_workers_from_one_server():
+    """Every loader's workers come from the same fork server (started once, preloaded), not from
+    a fresh interpreter per loader and never forked from the matching process itself."""
+    import os
+
+    assert match_pairs.worker_context().get_start_method() == "forkserver"
+    first = list(match_pairs._loader(_ParentPid(), 1))
+    second = list(match_pairs._loader(_ParentPid(), 1))
+    assert first == second and first[0] != os.getpid()
