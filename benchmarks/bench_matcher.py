@@ -10,7 +10,7 @@ Per-variant rows: each (model, size, variant) runs in a fresh subprocess: 1 warm
 matches M, and a 1024x1024 float32 matmul probe (GFLOP/s) before and after (machine drift).
 Variants: ``exact`` (the default float32 path), ``fast`` (``CasP.fast()``: fused RepVGG, SDPA,
 bf16 autocast of RSCA + fine stages where the CPU has native bf16), ``fast_fp32`` (fast without
-bf16), ``fast_cl`` (fast + channels_last), ``fast_compile`` (fast + torch.compile), ``fused``,
+bf16), ``fast_nchw`` (fast without channels_last), ``fast_compile`` (fast + torch.compile), ``fused``,
 ``sdpa``; on CUDA ``fp16`` / ``bf16`` autocast; ``official`` (needs --official) for its RSS.
 
 ``--official PATH``: PATH is an exported tree of the official repository (pq-chen/CasP, not part
@@ -39,7 +39,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = {320: (320, 256), 640: (640, 480), 832: (832, 608), 1152: (1152, 864)}  # 320: smoke
-CPU_VARIANTS = ["exact", "fast", "fast_fp32", "fast_cl", "fast_compile", "fused", "sdpa",
+CPU_VARIANTS = ["exact", "fast", "fast_fp32", "fast_nchw", "fast_compile", "fused", "sdpa",
                 "official"]
 CUDA_VARIANTS = ["exact", "fast", "fp16", "bf16", "official"]
 
@@ -120,8 +120,8 @@ def build(variant: str, args, sd, name, device):
         model.fast()
     elif variant == "fast_fp32":
         model.fast(bf16=False)
-    elif variant == "fast_cl":
-        model.fast(channels_last=True)
+    elif variant == "fast_nchw":
+        model.fast(channels_last=False)
     elif variant == "fast_compile":
         model.fast(compile=True)
     elif variant == "fused":

@@ -38,8 +38,9 @@ class CasPMatcher:
         "border_removal": 2,      # 1/8 tokens this close to the border cannot match
         "batch_size": 4,          # pairs per forward when network sizes agree
         "mixed_precision": "fp16",  # on CUDA: fp16 | bf16 | None (CPU always fp32)
-        "fast": False,            # CasP.fast(): fused RepVGG + SDPA + bf16 autocast on CPUs
-                                  # with native bf16 (faster, not bit-exact)
+        "fast": False,            # CasP.fast(): fused RepVGG, SDPA, sparse fine fusion,
+                                  # channels_last, bf16 autocast on CPUs with native bf16
+                                  # (faster, not bit-exact)
         "fuse_repvgg": False,     # fold RepVGG branches only (not bit-exact)
         "sdpa": False,            # fused attention kernels only (not bit-exact)
         "official_scaling": False,  # map points back with p * s (official) instead of hloc's rule

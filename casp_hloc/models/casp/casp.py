@@ -13,8 +13,8 @@ gathering instead of a full unfold, no FineHomo zero padding, the rescaled posit
 per size, full-resolution stages run image by image above ``chunk_pixels``, zero matches return
 empty tensors (the official code crashes), no mask / padding path. Optional, not bit-exact:
 ``fast()`` (fused RepVGG branches, SDPA attention, the fine fusion computed only around the
-match windows, bf16 autocast on CPUs with native bf16),
-or each alone (``fuse_repvgg()``, ``use_sdpa(True)``).
+match windows, bf16 autocast on CPUs with native bf16, channels_last convolutions), or each
+alone (``fuse_repvgg()``, ``use_sdpa(True)``).
 """
 from __future__ import annotations
 
@@ -131,7 +131,7 @@ class CasP(nn.Module):
         return self
 
     def fast(self, enabled: bool = True, *, bf16: bool | None = None, sdpa: bool = True,
-             fuse: bool = True, sparse_fine: bool = True, channels_last: bool = False,
+             fuse: bool = True, sparse_fine: bool = True, channels_last: bool = True,
              compile: bool = False,
              bf16_stages: tuple[str, ...] = BF16_STAGES) -> "CasP":
         """Inference speed-ups that change the results slightly (not bit-exact); returns self.
@@ -145,7 +145,8 @@ class CasP(nn.Module):
         rounding keeps the matches (RSCA, fine fusion, homography CNN); the 1/16 top-k, the 1/8
         partial softmax and the pixel-level / homography geometry stay in float32 inside them.
         bf16 in the encoders or the 1/16 interaction moves a third of the matches (their
-        argmax decisions flip). channels_last: NHWC memory format for the convolutions.
+        argmax decisions flip). channels_last: NHWC memory format for the convolutions (measured
+        0.79x the time of NCHW in fast mode, lite 1152, 2 threads).
         compile: ``torch.compile`` the encoders and the 1/16 interaction (the first call per
         input size compiles). ``fast(False)`` restores the exact mode (a compiled module stays
         compiled).
