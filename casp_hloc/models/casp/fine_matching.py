@@ -137,9 +137,9 @@ class SparseFusion:
         h2, w2 = self.x2.shape[2:]
         h4, w4 = self.x4.shape[2:]
         # positions of the 1/4 output that the 1/2 up-sampling reads
-        b2, y2, x2 = self.in2.nonzero(as_tuple=True)
-        (y4a, y4b, fy), (x4a, x4b, fx) = upsample_sources(y2, h2, h4), upsample_sources(x2, w2, w4)
-        out4 = torch.zeros(self.x4.shape[0], h4, w4, dtype=torch.bool, device=y2.device)
+        b2, r2, c2 = self.in2.nonzero(as_tuple=True)
+        (y4a, y4b, fy), (x4a, x4b, fx) = upsample_sources(r2, h2, h4), upsample_sources(c2, w2, w4)
+        out4 = torch.zeros(self.x4.shape[0], h4, w4, dtype=torch.bool, device=r2.device)
         for yy in (y4a, y4b):
             for xx in (x4a, x4b):
                 out4[b2, yy, xx] = True
@@ -147,13 +147,13 @@ class SparseFusion:
         in4 = dilate(mid4)
         # 1/4 level: z4 = proj1(x4) + up(proj2(x8)) at in4, then the conv block down to out4
         y8 = pre.projs[2](self.x8)
-        b4, yi, xi = in4.nonzero(as_tuple=True)
-        z4 = pointwise(pre.projs[1], self.x4[b4, :, yi, xi])
-        z4 = z4 + bilinear_at(y8, b4, upsample_sources(yi, h4, y8.shape[2]),
-                              upsample_sources(xi, w4, y8.shape[3]))
+        b4, r4, c4 = in4.nonzero(as_tuple=True)
+        z4 = pointwise(pre.projs[1], self.x4[b4, :, r4, c4])
+        z4 = z4 + bilinear_at(y8, b4, upsample_sources(r4, h4, y8.shape[2]),
+                              upsample_sources(c4, w4, y8.shape[3]))
         y4, idx4 = self._block(pre.fusions[1], in4, z4, mid4, out4)
         # 1/2 level: z2 = proj0(x2) + up(y4) at in2, then the conv block down to the windows
-        z2 = pointwise(pre.projs[0], self.x2[b2, :, y2, x2])
+        z2 = pointwise(pre.projs[0], self.x2[b2, :, r2, c2])
         y4map = SparseMap(idx4, y4)
         z2 = z2 + y4map.bilinear(b2, (y4a, y4b, fy), (x4a, x4b, fx))
         y2v, idx2 = self._block(pre.fusions[0], self.in2, z2, self.mid2, self.out2)
