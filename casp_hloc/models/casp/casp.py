@@ -228,8 +228,8 @@ class CasP(nn.Module):
         """Low-level maps of both images: [(x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)]. Equal sizes
         run as one batch of 2N images when that fits :meth:`images_per_call`, else each side in
         calls of that many images (the per-image results are the same)."""
-        n = image0.shape[0]
-        if image0.shape == image1.shape and (self.images_per_call(*image0.shape[2:]) or 2 * n) >= 2 * n:
+        per_call = self.images_per_call(*image0.shape[2:])
+        if image0.shape == image1.shape and (per_call is None or per_call >= 2 * image0.shape[0]):
             with self._autocast("low_level_encoder", image0):
                 feats = self.low_level_encoder(torch.cat([image0, image1]))
             return [f.chunk(2) for f in feats]

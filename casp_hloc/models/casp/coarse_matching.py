@@ -59,12 +59,11 @@ def cell_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, priors: to
     """Head-split region attention: q (n, h, L, 4, d) attends, per cell, to the 4k tokens of
     the prior cells of k / v (n, h, L', 4, d) -> (n, h, L, 4, d). The keys and values are
     gathered straight into the head-split layout, so no gathered copy is re-laid out."""
-    n, h, _, _, d = k.shape
-    l, kk = priors.shape[1:]
+    n, h, d = k.shape[0], k.shape[1], k.shape[-1]
+    heads_priors = priors[:, None].expand(-1, h, -1, -1).flatten(0, 1)   # (n*h, L, k)
 
-    def gather(t):  # (n, h, L', 4, d) -> (n, h, L, 4k, d), one index per cell
-        return torch.stack([t[i].index_select(1, priors[i].flatten()) for i in range(n)]
-                           ).reshape(n, h, l, 4 * kk, d)
+    def gather(t):  # (n, h, L', 4, d) -> (n, h, L, 4k, d): the cells of every head at once
+        return gather_cells(t.flatten(0, 1), heads_priors).unflatten(0, (n, h))
 
     kg, vg = gather(k), gather(v)
     return torch.softmax((q * d ** -0.5) @ kg.transpose(-1, -2), dim=-1) @ vg

@@ -53,18 +53,21 @@ class FinePreprocess(nn.Module):
         """Windows of the (n,C,H/2,W/2) map around 1/8 tokens -> (M, C, 5, 5). Equal to the
         official unfold(5, stride 4, padding 2) selection, gathered directly; positions outside
         the map are zero (the unfold's padding) without building a padded copy of the map."""
-        w8 = fmap.shape[3] // (self.stride)
+        rows, cols, inside = self.window_positions(tokens, *fmap.shape[2:])
+        return zero_outside(fmap[batch[:, None, None], :, rows, cols], inside)
+
+    def window_positions(self, tokens: torch.Tensor, height: int, width: int):
+        """The 1/2-map pixels under each token's 5x5 window: rows (M, 5, 1) and columns
+        (M, 1, 5) clamped into the (height, width) map, and (M, 5, 5) True where the window
+        position lies inside the map."""
         k, p, s = self.window_size, self.padding, self.stride
-        r, c = tokens // w8, tokens % w8
-        off = torch.arange(k, device=fmap.device) - p
-        rows = (s * r)[:, None] + off                           # (M, 5) map rows
-        cols = (s * c)[:, None] + off
-        inside = (((rows >= 0) & (rows < fmap.shape[2]))[:, :, None]
-                  & ((cols >= 0) & (cols < fmap.shape[3]))[:, None, :])   # (M, 5, 5)
-        win = fmap[batch[:, None, None], :, rows.clamp(0, fmap.shape[2] - 1)[:, :, None],
-                   cols.clamp(0, fmap.shape[3] - 1)[:, None, :]]           # (M, 5, 5, C)
-        win = torch.where(inside[..., None], win, win.new_zeros(()))
-        return win.permute(0, 3, 1, 2)
+        w8 = width // s
+        off = torch.arange(k, device=tokens.device) - p
+        rows = (s * (tokens // w8))[:, None] + off                      # (M, 5) map rows
+        cols = (s * (tokens % w8))[:, None] + off
+        inside = (((rows >= 0) & (rows < height))[:, :, None]
+                  & ((cols >= 0) & (cols < width))[:, None, :])
+        return rows.clamp(0, height - 1)[:, :, None], cols.clamp(0, width - 1)[:, None, :], inside
 
     def forward(self, feats0: list[torch.Tensor], feats1: list[torch.Tensor],
                 indices: torch.Tensor, images_per_call: int | None = None
@@ -115,17 +118,11 @@ class SparseFusion:
                  tokens: torch.Tensor):
         self.pre = pre
         self.x2, self.x4, self.x8 = feats
-        self.batch, self.tokens = batch, tokens
+        self.batch = batch
         n, _, h2, w2 = self.x2.shape
-        k, p, s = pre.window_size, pre.padding, pre.stride
-        w8 = w2 // s
-        off = torch.arange(k, device=tokens.device) - p
-        self.rows = (s * (tokens // w8))[:, None] + off                # (M, 5) 1/2-map rows
-        self.cols = (s * (tokens % w8))[:, None] + off
+        self.rows, self.cols, self.inside = pre.window_positions(tokens, h2, w2)
         out2 = torch.zeros(n, h2, w2, dtype=torch.bool, device=tokens.device)
-        r = self.rows.clamp(0, h2 - 1)[:, :, None].expand(-1, -1, k)
-        c = self.cols.clamp(0, w2 - 1)[:, None, :].expand(-1, k, -1)
-        out2[batch[:, None, None].expand(-1, k, k), r, c] = True
+        out2[batch[:, None, None], self.rows, self.cols] = True
         self.out2 = out2
         self.mid2 = dilate(out2)
         self.in2 = dilate(self.mid2)
@@ -149,24 +146,16 @@ class SparseFusion:
         y8 = pre.projs[2](self.x8)
         b4, r4, c4 = in4.nonzero(as_tuple=True)
         z4 = pointwise(pre.projs[1], self.x4[b4, :, r4, c4])
-        z4 = z4 + bilinear_at(y8, b4, upsample_sources(r4, h4, y8.shape[2]),
-                              upsample_sources(c4, w4, y8.shape[3]))
+        z4 = z4 + lerp2(lambda y, x: y8[b4, :, y, x], upsample_sources(r4, h4, y8.shape[2]),
+                        upsample_sources(c4, w4, y8.shape[3]))
         y4, idx4 = self._block(pre.fusions[1], in4, z4, mid4, out4)
         # 1/2 level: z2 = proj0(x2) + up(y4) at in2, then the conv block down to the windows
         z2 = pointwise(pre.projs[0], self.x2[b2, :, r2, c2])
         y4map = SparseMap(idx4, y4)
         z2 = z2 + y4map.bilinear(b2, (y4a, y4b, fy), (x4a, x4b, fx))
         y2v, idx2 = self._block(pre.fusions[0], self.in2, z2, self.mid2, self.out2)
-        # windows: gather, zero outside the map
-        k = pre.window_size
-        inside = (((self.rows >= 0) & (self.rows < h2))[:, :, None]
-                  & ((self.cols >= 0) & (self.cols < w2))[:, None, :])
-        rows = self.rows.clamp(0, h2 - 1)[:, :, None].expand(-1, -1, k)
-        cols = self.cols.clamp(0, w2 - 1)[:, None, :].expand(-1, k, -1)
-        pos = idx2[self.batch[:, None, None].expand(-1, k, k), rows, cols]      # (M, 5, 5)
-        win = y2v[pos]                                                        # (M, 5, 5, C2)
-        win = torch.where(inside[..., None], win, win.new_zeros(()))
-        return win.permute(0, 3, 1, 2).contiguous()
+        pos = idx2[self.batch[:, None, None], self.rows, self.cols]           # (M, 5, 5)
+        return zero_outside(y2v[pos], self.inside).contiguous()
 
     @staticmethod
     def _block(block: nn.Sequential, where_in: torch.Tensor, z: torch.Tensor,
@@ -201,7 +190,6 @@ class SparseMap:
     def conv3x3(self, conv: nn.Conv2d, where: torch.Tensor) -> torch.Tensor:
         """conv (3x3, stride 1, zero padding 1) evaluated at the positions of mask ``where``
         (every in-map neighbour of which must be stored) -> (K_where, C_out)."""
-        n, h, w = where.shape
         b, y, x = where.nonzero(as_tuple=True)
         padded = F.pad(self.index, (1, 1, 1, 1), value=-1)              # (N, H+2, W+2)
         d = torch.arange(3, device=y.device)
@@ -215,16 +203,7 @@ class SparseMap:
 
     def bilinear(self, b: torch.Tensor, ys, xs) -> torch.Tensor:
         """Bilinear values at (b, source rows/cols from :func:`upsample_sources`) -> (K, C)."""
-        (ya, yb, fy), (xa, xb, fx) = ys, xs
-        v = self.values
-        fy, fx = fy[:, None].to(v.dtype), fx[:, None].to(v.dtype)
-
-        def at(yy, xx):
-            return v[self.index[b, yy, xx]]
-
-        top = at(ya, xa) * (1 - fx) + at(ya, xb) * fx
-        bottom = at(yb, xa) * (1 - fx) + at(yb, xb) * fx
-        return top * (1 - fy) + bottom * fy
+        return lerp2(lambda y, x: self.values[self.index[b, y, x]], ys, xs)
 
 
 def dilate(mask: torch.Tensor) -> torch.Tensor:
@@ -242,12 +221,14 @@ def upsample_sources(dst: torch.Tensor, out_size: int, in_size: int):
     return lo, hi, src - lo.to(torch.float32)
 
 
-def bilinear_at(fmap: torch.Tensor, b: torch.Tensor, ys, xs) -> torch.Tensor:
-    """Bilinear samples of a dense (N, C, H, W) map at source rows/cols -> (K, C)."""
+def lerp2(at, ys, xs) -> torch.Tensor:
+    """Bilinear interpolation from ``at(rows, cols) -> (K, C)`` values at the source pixels
+    given per axis as :func:`upsample_sources` returns them -> (K, C)."""
     (ya, yb, fy), (xa, xb, fx) = ys, xs
-    fy, fx = fy[:, None].to(fmap.dtype), fx[:, None].to(fmap.dtype)
-    top = fmap[b, :, ya, xa] * (1 - fx) + fmap[b, :, ya, xb] * fx
-    bottom = fmap[b, :, yb, xa] * (1 - fx) + fmap[b, :, yb, xb] * fx
+    tl, tr, bl, br = at(ya, xa), at(ya, xb), at(yb, xa), at(yb, xb)
+    fy, fx = fy[:, None].to(tl.dtype), fx[:, None].to(tl.dtype)
+    top = tl * (1 - fx) + tr * fx
+    bottom = bl * (1 - fx) + br * fx
     return top * (1 - fy) + bottom * fy
 
 
@@ -255,6 +236,12 @@ def pointwise(conv: nn.Conv2d, values: torch.Tensor) -> torch.Tensor:
     """A 1x1 convolution applied to compact (K, C) values."""
     out = values @ conv.weight[:, :, 0, 0].to(values.dtype).t()
     return out if conv.bias is None else out + conv.bias.to(out.dtype)
+
+
+def zero_outside(win: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+    """(M, 5, 5, C) gathered windows -> (M, C, 5, 5), zero where ``inside`` is False (the
+    official unfold's zero padding)."""
+    return torch.where(inside[..., None], win, win.new_zeros(())).permute(0, 3, 1, 2)
 
 
 def full_precision(ref: torch.Tensor):
