@@ -8,7 +8,7 @@ import torch
 from casp_hloc.matchers import CasPMatcher
 from casp_hloc.models.casp import CasP, casp_config
 from casp_hloc.models.casp.coarse_matching import inject_ground_truth, patchify, unpatchify
-from casp_hloc.weights import resolve_weights
+from casp_hloc.weights import DEFAULT_WEIGHTS, OFFICIAL_TRAIN_SIZE, WEIGHTS, resolve_weights
 from conftest import textured_image
 
 
@@ -103,9 +103,56 @@ def test_strict_load_of_saved_state_dict(tmp_path):
     full = CasP(casp_config("casp_full"))
     with pytest.raises(RuntimeError, match="size mismatch"):
         full.load_state_dict(model.state_dict())
-    # the matcher infers full vs lite from a path
+    # the matcher infers full vs lite from a path; an official-format file keeps the official
+    # positional rule (train_size 832)
     m = CasPMatcher(str(path), resize_max=128)
     assert m.model_name == "casp_lite"
+    assert m.conf["train_size"] == OFFICIAL_TRAIN_SIZE == 832
+    assert m.model.positional_encoding.train_size == 832 and m.model.config["train_size"] == 832
+
+
+def test_weights_build_with_the_train_size_they_were_trained_with():
+    """The shipped weights (256 x 256 crops) run with train_size 256; the official table entries
+    keep 832; an explicit train_size overrides and changes the fingerprint."""
+    assert WEIGHTS[DEFAULT_WEIGHTS].train_size == 256
+    assert WEIGHTS["casp_outdoor"].train_size == WEIGHTS["casp_minima"].train_size == 832
+    try:
+        resolve_weights(DEFAULT_WEIGHTS)
+    except FileNotFoundError as e:
+        pytest.skip(f"no shipped weights: {e}")
+    shipped = CasPMatcher(resize_max=256)
+    assert shipped.conf["train_size"] == 256
+    assert shipped.model.positional_encoding.train_size == 256
+    assert shipped.model.config["train_size"] == 256
+    other = CasPMatcher(resize_max=256, train_size=832)
+    assert other.model.positional_encoding.train_size == 832
+    assert other.fingerprint != shipped.fingerprint
+    # at 512 px the two rules read different tables (rescaled vs not); at 256 px the same one
+    pe = shipped.model.positional_encoding
+    assert torch.equal(pe(256, 256), other.model.positional_encoding(256, 256))
+    assert not torch.allclose(pe(512, 512), other.model.positional_encoding(512, 512))
+    with pytest.raises(ValueError, match="train_size"):
+        CasPMatcher("random", train_size=10)
+
+
+def test_positional_offset_reads_another_window_of_the_table():
+    torch.manual_seed(0)
+    model = CasP(casp_config("casp_lite", threshold=0.0)).eval()
+    img = torch.rand(1, 1, 128, 128)
+    data = {"image0": img, "image1": img.flip(-1)}
+    with torch.inference_mode():
+        ref = model(data)
+        same = model({**data, "pe_offset0": (0, 0), "pe_offset1": (0, 0)})
+        moved = model({**data, "pe_offset0": (3, 5)})
+    assert torch.equal(ref["selfcoc_16x0"], same["selfcoc_16x0"])
+    assert not torch.allclose(ref["selfcoc_16x0"], moved["selfcoc_16x0"])
+    assert torch.equal(ref["selfcoc_16x1"], moved["selfcoc_16x1"])  # image 1 kept its window
+    # the window is the table shifted: offset (3, 5) at token (r, c) = table row 3+r, col 5+c
+    pe = model.positional_encoding(128, 128)
+    win = CasP._pe_window(pe, (128, 16, 16), (3, 5))
+    assert torch.equal(win, pe.permute(2, 0, 1)[:128, 3:19, 5:21])
+    with pytest.raises(ValueError, match="outside"):
+        model({**data, "pe_offset0": (250, 0)})
 
 
 def test_invalid_sizes_raise():

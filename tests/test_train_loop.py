@@ -14,7 +14,9 @@ from casp_hloc.conf import merge
 from casp_hloc.train import supervision
 from casp_hloc.train.data import HomographyPairs, collate
 from casp_hloc.train.losses import casp_loss
-from casp_hloc.train.trainer import build_model, confs, default_conf, export, main
+from casp_hloc.train.trainer import (build_model, confs, default_conf, export, main, pe_offsets,
+                                     trained_train_size)
+from casp_hloc.weights import WEIGHTS, load_checkpoint, sha256sum
 
 from test_train_data import texture
 
@@ -84,13 +86,51 @@ def test_resume_is_exact_and_budget_and_export(photos, tmp_path):
     # fp16 export: small and loadable into the model
     w = export(straight, tmp_path / "w.pth")
     assert w.stat().st_size < 30 * 2**20
-    sd = torch.load(w, map_location="cpu")
+    sd = torch.load(w, map_location="cpu")["state_dict"]
     assert all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
     model = build_model(conf)
     model.load_state_dict(sd)
     for k, v in model.state_dict().items():
         ref = wa[k].half().to(v.dtype) if wa[k].is_floating_point() else wa[k]
         torch.testing.assert_close(v, ref, rtol=0, atol=0, msg=k)
+
+
+def test_export_records_the_train_size_it_was_trained_with(photos, tmp_path):
+    """The exported file and its weights-table entry carry the positional rule of training:
+    the crop's long side, plus 8 px per token of position offset."""
+    conf = merge(default_conf, {**TINY, "homography": {"size": (96, 64)}})
+    assert trained_train_size(conf) == 96
+    assert trained_train_size(merge(conf, {"position_offset": 4})) == 96 + 32
+    ckpt = main(conf, photos, tmp_path / "a", max_steps=1, num_threads=1)
+    w = export(ckpt, tmp_path / "w.pth")
+    sd, meta = load_checkpoint(w)
+    assert meta["train_size"] == 96 and meta["model"] == "casp_lite" and meta["step"] == 1
+    entry = json.loads((tmp_path / "w.pth.entry.json").read_text())
+    assert entry == {"file": "w.pth", "sha256": sha256sum(w), "model": "casp_lite", "train_size": 96}
+    assert set(entry) <= set(WEIGHTS["casp_hloc_lite"].__dataclass_fields__)
+    from casp_hloc.matchers import CasPMatcher
+    m = CasPMatcher(str(w), resize_max=128)
+    assert m.conf["train_size"] == 96 and m.model.positional_encoding.train_size == 96
+    # the checkpoint saved while training carries the same record
+    assert load_checkpoint(tmp_path / "a" / "latest_fp16.pth")[1]["train_size"] == 96
+
+
+def test_position_offsets_are_a_pure_function_of_the_step(photos, tmp_path):
+    conf = merge(default_conf, {**TINY, "position_offset": 5})
+    assert pe_offsets(0, merge(default_conf, TINY)) == {}
+    draws = [pe_offsets(s, conf) for s in range(200)]
+    assert draws[:3] == [pe_offsets(s, conf) for s in range(3)]
+    values = np.array([d[k] for d in draws for k in ("pe_offset0", "pe_offset1")])
+    assert values.min() == 0 and values.max() == 5  # the whole range is drawn
+    # position-robust training runs, resumes exactly, and refuses offsets past the table
+    straight = main(conf, photos, tmp_path / "a", max_steps=2, num_threads=1)
+    main(conf, photos, tmp_path / "b", max_steps=1, num_threads=1)
+    resumed = main(conf, photos, tmp_path / "b", max_steps=2, resume=True, num_threads=1)
+    wa, wb = _weights(straight), _weights(resumed)
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0, msg=k)
+    with pytest.raises(ValueError, match="position_offset"):
+        main(merge(conf, {"position_offset": 250}), photos, tmp_path / "c", max_steps=1)
 
 
 def test_presets_are_valid():
@@ -140,7 +180,7 @@ def test_init_weights_starts_a_fresh_run_from_weights(photos, tmp_path):
     out = main(conf, photos, tmp_path / "b", max_steps=0, init_weights=w, num_threads=1)
     ck = torch.load(out, map_location="cpu", weights_only=False)
     assert ck["step"] == 0 and not ck["optimizer"]["state"]
-    sd = torch.load(w, map_location="cpu")
+    sd = torch.load(w, map_location="cpu")["state_dict"]
     for k, v in ck["model"].items():
         torch.testing.assert_close(v, sd[k].to(v.dtype), rtol=0, atol=0, msg=k)
     assert json.loads((tmp_path / "b" / "conf.json").read_text())["init_weights"] == str(w)

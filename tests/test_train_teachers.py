@@ -138,8 +138,8 @@ def test_trainer_distillation_resumes_and_exports_plain_weights(photos, tmp_path
     cb = torch.load(resumed, map_location="cpu", weights_only=False)
     for k, v in ck["distill_heads"].items():
         torch.testing.assert_close(cb["distill_heads"][k], v, rtol=0, atol=0)
-    # the exported weights are an official-format state_dict: strict load into CasP
-    sd = torch.load(export(straight, tmp_path / "w.pth"), map_location="cpu")
+    # the exported weights hold an official-format state_dict: strict load into CasP
+    sd = torch.load(export(straight, tmp_path / "w.pth"), map_location="cpu")["state_dict"]
     model = build_model(conf)
     model.load_state_dict(sd)
     assert set(sd) == set(model.state_dict())

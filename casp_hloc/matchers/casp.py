@@ -22,7 +22,8 @@ from ..models.casp import CasP, casp_config
 from ..utils.image import (MIN_NETWORK_SIDE, NETWORK_FACTOR, fits_network, network_size,
                            resize_gray, to_gray_float)
 from ..utils.pixels import resized_to_original
-from ..weights import infer_model_name, load_state_dict, resolve_weights, sha256sum
+from ..weights import (OFFICIAL_TRAIN_SIZE, infer_model_name, inference_settings,
+                       load_checkpoint, resolve_weights, sha256sum)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -34,6 +35,9 @@ class CasPMatcher:
         "resize_force": False,    # also upscale images smaller than resize_max
         "threshold": None,        # coarse confidence threshold; None = the weights' recommended
                                   # value (official default 0.2, see casp_hloc.weights.WEIGHTS)
+        "train_size": None,       # positional rule: long side (px) the weights were trained at,
+                                  # the table is rescaled above it; None = the weights' own
+                                  # (weights table / exported file; official checkpoints 832)
         "topk": 8,                # 1/16 priors per token
         "border_removal": 2,      # 1/8 tokens this close to the border cannot match
         "batch_size": 4,          # pairs per forward when network sizes agree
@@ -60,15 +64,19 @@ class CasPMatcher:
             # deterministic random weights (tests, benchmarks): PyTorch's default init drawn
             # from a private RNG stream; the global RNG state is left untouched
             name = self.conf["model"] or "casp_lite"
+            if self.conf["train_size"] is None:
+                self.conf["train_size"] = OFFICIAL_TRAIN_SIZE
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(int(self.conf["seed"]))
                 model = CasP(self._model_config(name))
             self.weights_id = f"random:{name}:{self.conf['seed']}"
         else:
             path, entry = resolve_weights(weights)
-            state = load_state_dict(path)
+            state, meta = load_checkpoint(path)
             if self.conf["threshold"] is None:
                 self.conf["threshold"] = entry.threshold if entry else 0.2
+            if self.conf["train_size"] is None:
+                self.conf["train_size"] = inference_settings(entry, meta)["train_size"]
             name = self.conf["model"] or (entry.model if entry else infer_model_name(state))
             model = CasP(self._model_config(name))
             model.load_state_dict(state)
@@ -83,8 +91,11 @@ class CasPMatcher:
             self.model.use_sdpa(True)
 
     def _model_config(self, name: str) -> dict:
+        train_size = int(self.conf["train_size"])
+        if train_size < 64:
+            raise ValueError(f"train_size must be an image side in pixels >= 64, got {train_size}")
         return casp_config(name, threshold=self.conf["threshold"], topk=self.conf["topk"],
-                           border_removal=self.conf["border_removal"])
+                           border_removal=self.conf["border_removal"], train_size=train_size)
 
     @property
     def fingerprint(self) -> str:

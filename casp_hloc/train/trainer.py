@@ -46,6 +46,9 @@ default_conf = {
     "weight_decay": 0.05,
     "grad_clip": 1.0,
     "max_fine": 128,  # GT coarse matches per pair sent to the fine stage
+    "position_offset": 0,  # position-robust training: each image reads the 1/8 positional table at
+                           # a random (row, col) offset in [0, this] tokens, so small crops see the
+                           # table's positions up to crop/8 + this (0: the official (0, 0) window)
     "freeze": [],  # top-level model modules kept fixed (weights and BatchNorm statistics), e.g. the
                    # coarse part for a fine-stage-only phase: no backward through them (faster steps)
     "num_workers": 0,  # data worker processes (0: in the training process); any value gives the same batches
@@ -95,6 +98,36 @@ def build_model(conf: dict):
 
     cfg = casp_config(conf["model"], **conf["model_overrides"]) if conf["model_overrides"] else casp_config(conf["model"])
     return CasP(cfg)
+
+
+def crop_size(conf: dict) -> tuple[int, int]:
+    """(W, H) of the training pairs the conf's dataset produces."""
+    if conf["dataset"] == "homography":
+        return tuple(conf["homography"]["size"])
+    return tuple(conf[conf["dataset"]]["size"])
+
+
+def trained_train_size(conf: dict) -> int:
+    """The positional ``train_size`` that matches how ``conf`` trains: the longest side, in
+    pixels, whose 1/8 positions the training pairs reach (crop long side + 8 * position_offset).
+    Inference must build the model with it (:mod:`casp_hloc.weights`)."""
+    return int(max(crop_size(conf)) + 8 * int(conf["position_offset"]))
+
+
+def pe_offsets(step: int, conf: dict) -> dict:
+    """``{"pe_offset0": (row, col), "pe_offset1": ...}`` of training step ``step`` (a pure function
+    of the seed and the step, so resumed runs draw the same); empty when position_offset is 0."""
+    top = int(conf["position_offset"])
+    if top <= 0:
+        return {}
+    o = np.random.default_rng([conf["seed"], step, 8]).integers(0, top + 1, size=(2, 2))
+    return {"pe_offset0": tuple(int(v) for v in o[0]), "pe_offset1": tuple(int(v) for v in o[1])}
+
+
+def weights_metadata(conf: dict, step: int) -> dict:
+    """What inference must know about weights trained with ``conf`` (stored in exported files)."""
+    return {"model": conf["model"], "train_size": trained_train_size(conf), "step": int(step),
+            "crop_size": list(crop_size(conf)), "position_offset": int(conf["position_offset"])}
 
 
 def batchnorm_eval(module: torch.nn.Module) -> None:
@@ -213,26 +246,38 @@ def _set_seeds(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def fp16_state_dict(model: torch.nn.Module) -> dict:
-    return {k: (v.half() if v.is_floating_point() else v).cpu().clone() for k, v in model.state_dict().items()}
-
-
 def _atomic_save(obj, path: Path) -> None:
     with io.atomic_path(path) as tmp:  # fsync-ed, then renamed onto path
         torch.save(obj, tmp)
 
 
+def weights_file(state_dict: dict, meta: dict) -> dict:
+    """The exported weights format: ``{"state_dict": fp16 tensors, "casp_hloc": meta}``
+    (:func:`casp_hloc.weights.load_checkpoint` reads both; the official loaders unwrap
+    ``state_dict``)."""
+    sd = {k: (v.half() if v.is_floating_point() else v).cpu().clone() for k, v in state_dict.items()}
+    return {"state_dict": sd, "casp_hloc": dict(meta)}
+
+
 def export(checkpoint: Path, output: Path) -> Path:
-    """Write the fp16 model state_dict of a training checkpoint (``last.pt``) to ``output``."""
+    """Write the fp16 model state_dict of a training checkpoint (``last.pt``) to ``output``, with
+    the inference settings training fixed (``train_size``), and beside it ``<output>.entry.json``:
+    the :data:`casp_hloc.weights.WEIGHTS` entry that ships the file with those settings."""
+    from ..weights import sha256sum
+
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
     if "model" not in ckpt:
         raise ValueError(f"{checkpoint} is not a casp_hloc training checkpoint (no 'model' entry)")
-    sd = {k: (v.half() if v.is_floating_point() else v) for k, v in ckpt["model"].items()}
+    conf = merge(default_conf, ckpt["conf"])
+    meta = weights_metadata(conf, ckpt["step"])
     output = Path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(sd, output)
-    logger.info("Exported step %d (%s) to %s (%.1f MB)", ckpt["step"], ckpt["conf"]["model"], output,
-                output.stat().st_size / 2**20)
+    _atomic_save(weights_file(ckpt["model"], meta), output)
+    entry = {"file": output.name, "sha256": sha256sum(output), "model": meta["model"],
+             "train_size": meta["train_size"]}
+    io.write_text(output.with_name(output.name + ".entry.json"), json.dumps(entry, indent=2) + "\n")
+    logger.info("Exported step %d (%s, train_size %d) to %s (%.1f MB)", ckpt["step"], conf["model"],
+                meta["train_size"], output, output.stat().st_size / 2**20)
     return output
 
 
@@ -339,6 +384,10 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     conf = merge(default_conf, conf)
     if max_steps is not None:
         conf["max_steps"] = int(max_steps)
+    tokens = max(crop_size(conf)) // 8 + int(conf["position_offset"])
+    if int(conf["position_offset"]) < 0 or tokens > 256:
+        raise ValueError(f"position_offset={conf['position_offset']}: must be >= 0 with crop/8 + "
+                         f"offset <= 256 tokens (the positional table), got {tokens}")
     start_time = time.time()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -377,7 +426,8 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
                       **({} if heads is None else {"distill_heads": heads.state_dict()}),
                       "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                               "python": random.getstate()}}, ckpt_path)
-        _atomic_save(fp16_state_dict(model), run_dir / "latest_fp16.pth")
+        _atomic_save(weights_file(model.state_dict(), weights_metadata(conf, step)),
+                     run_dir / "latest_fp16.pth")
         logger.info("Saved checkpoint at step %d to %s", step, ckpt_path)
 
     from tqdm import tqdm
@@ -410,7 +460,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
             batch, spv = next(batches)
             data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
                     "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
-                    "spv_coarse_indices": spv["spv_coarse_indices"].to(dev)}
+                    "spv_coarse_indices": spv["spv_coarse_indices"].to(dev), **pe_offsets(step, conf)}
             lr = lr_at(step, conf, segment)
             for g in opt.param_groups:
                 g["lr"] = lr

@@ -25,6 +25,9 @@ class WeightsEntry:
     source: str          # where a user gets the file
     threshold: float = 0.2  # recommended coarse threshold for these weights
     preliminary: bool = False  # True: known to be under-trained (see the model card)
+    # positional rule the weights were trained with: the long side (px) whose 1/8 positions
+    # training reached; the table is rescaled for inputs above it (official checkpoints: 832)
+    train_size: int = 832
 
 
 WEIGHTS: dict[str, WeightsEntry] = {
@@ -33,7 +36,7 @@ WEIGHTS: dict[str, WeightsEntry] = {
         "casp_hloc_lite_v4_fp16.pth",
         "c421e10d08d607d4cafacd4886c5789babaf68d7d5e846e591e7c7bd6c1fd0e2", "casp_lite",
         "shipped with the casp_hloc package (casp_hloc/weights/); reinstall casp-hloc if missing",
-        preliminary=True),
+        preliminary=True, train_size=256),  # trained on 256 x 256 crops (model card)
     # official checkpoints (full model), distributed by the CasP authors through their demo only
     "casp_outdoor": WeightsEntry(
         "casp_outdoor.pth", None, "casp_full",
@@ -43,6 +46,7 @@ WEIGHTS: dict[str, WeightsEntry] = {
         "the CasP authors (pq-chen/CasP, online demo); request the file from them"),
 }
 DEFAULT_WEIGHTS = "casp_hloc_lite"
+OFFICIAL_TRAIN_SIZE = 832  # the official configs' train_size (official checkpoints)
 
 
 def search_dirs() -> list[Path]:
@@ -90,13 +94,35 @@ def resolve_weights(spec: str | os.PathLike | None) -> tuple[Path, WeightsEntry 
         "directly (--weights /path/to/file.pth).")
 
 
-def load_state_dict(path: Path) -> dict[str, torch.Tensor]:
-    """Load a checkpoint file (plain state_dict, {'state_dict': ...} or 'net.'-prefixed), as
-    float32 tensors."""
+def load_checkpoint(path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+    """(float32 state_dict, metadata) of a weights file: a plain state_dict, ``{'state_dict':
+    ...}`` or 'net.'-prefixed (official; metadata ``{}``), or a ``casp_hloc.train`` export, whose
+    ``casp_hloc`` entry records what inference must reuse (``train_size``, ``model``)."""
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - report the file
         raise ValueError(f"Cannot read weights file {path}: {err}") from err
+    meta = obj.get("casp_hloc", {}) if isinstance(obj, dict) else {}
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: its 'casp_hloc' entry is not a dict")
+    return _state_dict(path, obj), meta
+
+
+def inference_settings(entry: WeightsEntry | None, meta: dict) -> dict:
+    """Settings training fixed for these weights: ``{"train_size": int}`` from the weights-table
+    entry, else from the file's metadata, else the official value."""
+    if entry is not None:
+        return {"train_size": int(entry.train_size)}
+    return {"train_size": int(meta.get("train_size", OFFICIAL_TRAIN_SIZE))}
+
+
+def load_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """Load a checkpoint file (plain state_dict, {'state_dict': ...} or 'net.'-prefixed), as
+    float32 tensors."""
+    return load_checkpoint(path)[0]
+
+
+def _state_dict(path: Path, obj) -> dict[str, torch.Tensor]:
     if isinstance(obj, dict) and "state_dict" in obj and isinstance(obj["state_dict"], dict):
         obj = obj["state_dict"]
     if isinstance(obj, dict) and "model" in obj and isinstance(obj["model"], dict):

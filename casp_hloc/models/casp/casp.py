@@ -66,13 +66,17 @@ CONFIGS = {
 
 def casp_config(name: str = "casp_lite", **overrides: Any) -> dict[str, Any]:
     """Official-style config dict by name; ``threshold=`` / ``topk=`` / ``border_removal=`` are
-    propagated to the coarse-matching sub-config as the official yaml interpolation does."""
+    propagated to the coarse-matching sub-config and ``train_size=`` / ``test_size=`` to the
+    positional encoding, as the official yaml interpolation does."""
     if name not in CONFIGS:
         raise ValueError(f"Unknown CasP config '{name}'; choose from {sorted(CONFIGS)}")
     conf = copy.deepcopy(CONFIGS[name])
     for key in ("threshold", "topk", "border_removal"):
         if key in overrides:
             conf["coarse_matching"][key] = overrides[key]
+    for key in ("train_size", "test_size"):  # the positional table's rescaling rule
+        if key in overrides:
+            conf["positional_encoding"][key] = overrides[key]
     return merge(conf, overrides)
 
 
@@ -263,6 +267,9 @@ class CasP(nn.Module):
                 priors (one-to-many, best first, -1 = none), injected into the top-k.
             spv_coarse_indices (training only): (3, M) int64 ground-truth 1/8 matches used by the
                 fine stage instead of the predicted ones.
+            pe_offset0, pe_offset1 (optional, position-robust training): (row, col) offset in
+                1/8 tokens at which the additive 1/8 positional table is read (default (0, 0),
+                the official rule); the 1/32 RoPE, which only sees relative positions, is unchanged.
         Output keys (M = number of matches over the batch):
             points0, points1: (M, 2) float32 (x, y) in input pixels, pixel centres at integers
                 (times scale0/scale1 if given); only points1 is sub-pixel.
@@ -289,10 +296,9 @@ class CasP(nn.Module):
         pe0 = self.positional_encoding(*image0.shape[2:]).to(x8_0.dtype)
         pe1 = self.positional_encoding(*image1.shape[2:]).to(x8_1.dtype)
         high = []
-        for x8, pe in ((x8_0, pe0), (x8_1, pe1)):
-            c8, h8, w8 = x8.shape[1:]
+        for x8, pe, offset in ((x8_0, pe0, data.get("pe_offset0")), (x8_1, pe1, data.get("pe_offset1"))):
             with self._autocast("high_level_encoder", x8):
-                high.append(self.high_level_encoder(x8 + pe.permute(2, 0, 1)[:c8, :h8, :w8]))
+                high.append(self.high_level_encoder(x8 + self._pe_window(pe, x8.shape[1:], offset)))
         (s16_0, s32_0), (s16_1, s32_1) = high
         out.update(selfcoc_16x0=s16_0.permute(0, 3, 1, 2), selfcoc_32x0=s32_0.permute(0, 3, 1, 2),
                    selfcoc_16x1=s16_1.permute(0, 3, 1, 2), selfcoc_32x1=s32_1.permute(0, 3, 1, 2))
@@ -351,6 +357,17 @@ class CasP(nn.Module):
             p1 = p1 * data["scale1"][b]
         out["points0"], out["points1"] = p0, p1
         return out
+
+    @staticmethod
+    def _pe_window(pe: torch.Tensor, chw: tuple[int, int, int], offset=None) -> torch.Tensor:
+        """(C8, h8, w8) window of the (T, T, D) positional table starting at ``offset`` (row, col)
+        in 1/8 tokens (None = the official (0, 0))."""
+        c8, h8, w8 = chw
+        oy, ox = (0, 0) if offset is None else (int(v) for v in offset)
+        if oy < 0 or ox < 0 or oy + h8 > pe.shape[0] or ox + w8 > pe.shape[1]:
+            raise ValueError(f"pe_offset {(oy, ox)} puts a {h8}x{w8} token map outside the "
+                             f"{pe.shape[0]}x{pe.shape[1]} positional table")
+        return pe.permute(2, 0, 1)[:c8, oy:oy + h8, ox:ox + w8]
 
     @staticmethod
     def _empty_fine(ref: torch.Tensor) -> dict[str, torch.Tensor]:
