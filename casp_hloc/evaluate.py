@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from .utils import io
-from .utils.poses import Pose, qvec_to_rotmat, read_poses
+from .utils.poses import Pose, qvec_to_rotmat, read_poses, rotation_angle
 from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -35,8 +35,7 @@ THRESHOLDS = {
 
 def rotation_error(R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Angle (degrees) of the rotation taking R_gt to R_est."""
-    cos = (np.trace(np.asarray(R_est) @ np.asarray(R_gt).T) - 1) / 2
-    return float(np.rad2deg(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return rotation_angle(np.asarray(R_est, np.float64) @ np.asarray(R_gt, np.float64).T)
 
 
 def pose_errors(R_est, t_est, R_gt, t_gt) -> tuple[float, float]:

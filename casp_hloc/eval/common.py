@@ -84,14 +84,12 @@ class CaspEval:
     name = "casp"
 
     def __init__(self, weights: str | None, resize_max: int, threshold: float | None = None,
-                 model: str | None = None, device: str | None = None):
+                 model: str | None = None, device: str | None = None,
+                 train_size: int | None = None):
         from ..matchers import CasPMatcher
 
-        conf = {}
-        if threshold is not None:
-            conf["threshold"] = threshold
-        if model is not None:
-            conf["model"] = model
+        given = {"threshold": threshold, "model": model, "train_size": train_size}
+        conf = {k: v for k, v in given.items() if v is not None}  # None: the weights' own
         self.matcher = CasPMatcher(weights=weights, resize_max=resize_max, device=device, **conf)
         self.fingerprint = self.matcher.fingerprint
 

@@ -85,11 +85,13 @@ def estimate(kp0: np.ndarray, kp1: np.ndarray, thresh: float) -> tuple[np.ndarra
 
 def main(data: Path, weights: str | None = None, resize_max: int = 640, json_path: Path | None = None,
          max_pairs: int | None = None, ransac_thresh: float = 3.0, threshold: float | None = None,
-         model: str | None = None, sift: bool = True, device: str | None = None) -> dict:
+         model: str | None = None, sift: bool = True, device: str | None = None,
+         train_size: int | None = None) -> dict:
     """Evaluate CasP (and SIFT) on ``data``; returns {"methods": {name: summary}, "pairs": [...]}
     and writes it to ``json_path`` if given."""
     pairs = read_pairs(Path(data))[:max_pairs]
-    methods = [CaspEval(weights, resize_max, threshold=threshold, model=model, device=device)]
+    methods = [CaspEval(weights, resize_max, threshold=threshold, model=model, device=device,
+                        train_size=train_size)]
     if sift:
         methods.append(SiftMatcher())
     per_pair = []

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..utils.image import read_image
+from ..utils.poses import rotation_angle
 from .common import CaspEval, SiftMatcher, eval_parser, method_summary, result_table, timed_match, write_result
 from ..utils.cli import parse_args, run as run_cli_main
 
@@ -47,15 +48,14 @@ def read_pairs(data: Path, pairs_file: str = "pairs_with_gt.txt") -> list[dict]:
 
 
 def angle_error_mat(R1: np.ndarray, R2: np.ndarray) -> float:
-    cos = (np.trace(R1.T @ R2) - 1) / 2
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return rotation_angle(np.asarray(R1, np.float64).T @ np.asarray(R2, np.float64))
 
 
 def angle_error_vec(v1: np.ndarray, v2: np.ndarray) -> float:
     n = np.linalg.norm(v1) * np.linalg.norm(v2)
     if n == 0:
         return 180.0
-    return float(np.degrees(np.arccos(np.clip(np.dot(v1, v2) / n, -1.0, 1.0))))
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(v1, v2)), np.dot(v1, v2))))
 
 
 def estimate_pose(kp0, kp1, K0, K1, thresh: float = 0.5, conf: float = 0.99999):

@@ -39,6 +39,15 @@ def qvec_to_rotmat(qvec) -> np.ndarray:
     ])
 
 
+def rotation_angle(R) -> float:
+    """Angle (degrees, in [0, 180]) of the rotation matrix ``R``, exact near 0 and 180:
+    ``atan2(|vee(R - R^T)|, trace(R) - 1)`` (= atan2(2 sin, 2 cos)), where ``arccos((trace - 1)
+    / 2)`` loses half the digits near 0 (about 1e-6 deg for an identity in float64)."""
+    R = np.asarray(R, np.float64)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.degrees(np.arctan2(np.linalg.norm(w), np.trace(R) - 1.0)))
+
+
 def rotmat_to_qvec(R) -> np.ndarray:
     """(3,3) rotation -> unit quaternion (w, x, y, z) with w >= 0 (numerically robust)."""
     R = np.asarray(R, np.float64)
