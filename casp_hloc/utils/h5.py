@@ -317,3 +317,34 @@ def read_provenance(path) -> dict | None:
     if isinstance(raw, bytes):
         raw = raw.decode()
     return json.loads(raw)
+
+
+# ------------------------------------------------------------------------- global descriptors
+GLOBAL_DESCRIPTOR = "global_descriptor"  # hloc's retrieval files: one (D,) dataset per image
+
+
+def write_global_descriptor(path, name: str, descriptor: np.ndarray) -> None:
+    """Write (overwrite) the ``global_descriptor`` (D,) float32 of image ``name``."""
+    d = np.asarray(descriptor, np.float32)
+    if d.ndim != 1 or not np.all(np.isfinite(d)):
+        raise ValueError(f"global descriptor of {name!r} must be a finite (D,) vector, got {d.shape}")
+    with open_h5(path, "a") as hfile:
+        _replace_group(hfile, name).create_dataset(GLOBAL_DESCRIPTOR, data=d)
+
+
+def read_global_descriptors(path, names: list[str] | None = None) -> tuple[list[str], np.ndarray]:
+    """(names, (N, D) float32) of the images with a ``global_descriptor`` (all of them, sorted,
+    or ``names`` in that order; a missing one raises naming the file)."""
+    with open_h5(path) as hfile:
+        if names is None:
+            names = [n for n in list_h5_names(hfile)
+                     if isinstance(hfile.get(f"{n}/{GLOBAL_DESCRIPTOR}"), h5py.Dataset)]
+        rows = []
+        for n in names:
+            d = hfile.get(f"{n}/{GLOBAL_DESCRIPTOR}")
+            if not isinstance(d, h5py.Dataset):
+                raise KeyError(f"{_file_name(hfile)} has no global_descriptor for image {n!r}")
+            rows.append(np.asarray(d[()], np.float32).reshape(-1))
+    if len({len(r) for r in rows}) > 1:
+        raise ValueError(f"{_file_name(hfile)}: global descriptors of different lengths")
+    return list(names), (np.stack(rows) if rows else np.zeros((0, 0), np.float32))

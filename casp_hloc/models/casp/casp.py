@@ -241,6 +241,16 @@ class CasP(nn.Module):
             f0, f1 = self._encode_chunked(image0), self._encode_chunked(image1)
         return list(zip(f0, f1))
 
+    def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The per-image part of the forward (low- and high-level encoders, no pair interaction)
+        of (N, 1, H, W) images -> ``feat_8x`` (N, C8, H/8, W/8), ``selfcoc_16x`` (N, H/16, W/16,
+        D16) and ``selfcoc_32x`` (N, H/32, W/32, D32), as the pair forward computes them."""
+        self.check_inputs(image, image)
+        x8 = self._encode_chunked(image)[2]
+        pe = self.positional_encoding(*image.shape[2:]).to(x8.dtype)
+        s16, s32 = self.high_level_encoder(x8 + self._pe_window(pe, x8.shape[1:]))
+        return {"feat_8x": x8, "selfcoc_16x": s16, "selfcoc_32x": s32}
+
     def _encode_chunked(self, images: torch.Tensor) -> list[torch.Tensor]:
         n = images.shape[0]
         step = self.images_per_call(*images.shape[2:]) or n
