@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -121,7 +120,6 @@ def sacre_coeur_sift_model(images: Path, out: Path) -> Path:
     done = out / "largest.txt"
     if done.exists():
         return Path(done.read_text().strip())
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     from colmap_sift import sift_reconstruct
 
     res = sift_reconstruct(images, out, num_threads=1)

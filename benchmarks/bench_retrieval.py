@@ -1,0 +1,101 @@
+"""Retrieval pairs vs exhaustive matching: recall of the covisible pairs and the time saved.
+
+    python benchmarks/bench_retrieval.py [--scenes lund_street fountain-P11 Herz-Jesus-P25]
+        [--k 3 5 10] [--min_shared 30] [--outputs outputs/retrieval]
+
+Ground truth per scene: the covisible pairs of a COLMAP SIFT reconstruction of its photos
+(pairs sharing at least ``--min_shared`` 3D points; ``colmap_sift.sift_reconstruct``, made once
+into ``--outputs``). For each k: recall = covisible pairs found among the top-k retrieval pairs
+(``casp_hloc.extract_global`` + ``casp_hloc.pairs_from_retrieval``, a pair counts in either
+direction), the number of pairs to match against exhaustive matching, and the descriptor time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+logger = logging.getLogger("casp_hloc")
+
+SCENES = {
+    "lund_street": SHARED / "data" / "multiview_lund_street" / "images",
+    "fountain-P11": SHARED / "data" / "multiview_strecha" / "fountain-P11" / "images",
+    "Herz-Jesus-P25": SHARED / "data" / "multiview_strecha" / "Herz-Jesus-P25" / "images",
+    "sacre_coeur": SHARED / "datasets" / "sacre_coeur" / "mapping",
+}
+
+
+def covisible_pairs(images: Path, out: Path, min_shared: int) -> tuple[set, int]:
+    """Unordered covisible pairs of the largest SIFT model and its number of registered images."""
+    import pycolmap
+
+    done = out / "largest.txt"
+    if not done.exists():
+        from colmap_sift import sift_reconstruct
+
+        res = sift_reconstruct(images, out, num_threads=2)
+        model_dir, _ = max(res["models"], key=lambda m: m[1]["num_reg_images"])
+        done.write_text(str(model_dir))
+    rec = pycolmap.Reconstruction(done.read_text().strip())
+    seen = {im.name: {p.point3D_id for p in im.points2D if p.has_point3D()}
+            for im in rec.images.values() if im.has_pose}
+    names = sorted(seen)
+    pairs = {(a, b) for i, a in enumerate(names) for b in names[i + 1:]
+             if len(seen[a] & seen[b]) >= min_shared}
+    return pairs, len(names)
+
+
+def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int) -> dict:
+    from casp_hloc import extract_global, pairs_from_retrieval
+    from casp_hloc.utils.image import list_images
+    from casp_hloc.utils.parsers import parse_retrieval
+
+    truth, n_reg = covisible_pairs(images, out / "sift", min_shared)
+    n = len(list_images(images))
+    t0 = time.perf_counter()
+    desc = extract_global.main({}, images, out, overwrite=True)
+    t_desc = time.perf_counter() - t0
+    row = {"scene": name, "images": n, "sift_registered": n_reg, "covisible_pairs": len(truth),
+           "exhaustive_pairs": n * (n - 1) // 2, "descriptor_s": round(t_desc, 1), "k": {}}
+    for k in ks:
+        got = parse_retrieval(pairs_from_retrieval.main(desc, out / f"pairs-top{k}.txt", k))
+        found = {tuple(sorted((q, d))) for q, dbs in got.items() for d in dbs}
+        row["k"][k] = {"pairs": len(found), "recall": len(found & truth) / max(len(truth), 1)}
+    logger.info("%s: %s", name, row)
+    return row
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scenes", nargs="+", default=["lund_street", "fountain-P11", "Herz-Jesus-P25"],
+                   choices=sorted(SCENES))
+    p.add_argument("--k", type=int, nargs="+", default=[3, 5, 10])
+    p.add_argument("--min_shared", type=int, default=30)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--outputs", type=Path, default=ROOT / "outputs" / "retrieval")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    rows = [run_scene(s, SCENES[s], args.outputs / s, args.k, args.min_shared) for s in args.scenes]
+    from casp_hloc.utils import io
+
+    io.write_text(args.outputs / "retrieval.json", json.dumps(rows, indent=1))
+    print("| scene | images | covisible pairs (SIFT, >= %d points) | exhaustive pairs | "
+          % args.min_shared + " | ".join(f"top-{k}: pairs / recall" for k in args.k)
+          + " | descriptors (s) |")
+    print("|" + "---|" * (5 + len(args.k)))
+    for r in rows:
+        cells = [f"{r['k'][k]['pairs']} / {r['k'][k]['recall']:.2f}" for k in args.k]
+        print(f"| {r['scene']} | {r['images']} | {r['covisible_pairs']} | {r['exhaustive_pairs']} | "
+              + " | ".join(cells) + f" | {r['descriptor_s']} |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
