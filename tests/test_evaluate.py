@@ -8,8 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from casp_hloc import evaluate
-from casp_hloc.utils.poses import (camera_center, qvec_to_rotmat, read_poses, rotmat_to_qvec,
-                                   write_poses)
+from casp_hloc.utils.poses import qvec_to_rotmat, read_poses, rotmat_to_qvec, write_poses
 
 
 def test_quaternion_roundtrip():
@@ -72,7 +71,6 @@ def test_pose_errors():
     rot, trans = evaluate.pose_errors(R_est, -R_est @ c_est, R_gt, t_gt)
     assert rot == pytest.approx(3.0, abs=1e-9)
     assert trans == pytest.approx(0.5, abs=1e-12)
-    assert camera_center(rotmat_to_qvec(R_gt), t_gt) == pytest.approx(c_gt)
 
 
 def test_recall_thresholds():

@@ -156,9 +156,6 @@ class HomographyPairs(PairDataset):
     def __len__(self) -> int:
         return self.length
 
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
     def _photo(self, k: int) -> np.ndarray:
         if k not in self._cache:
             img = to_gray_float(read_image(self.files[k], grayscale=True))

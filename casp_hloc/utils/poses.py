@@ -57,12 +57,6 @@ def rotmat_to_qvec(R) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
-def camera_center(qvec, tvec) -> np.ndarray:
-    """World position of the camera of pose cam_from_world (qvec wxyz, tvec)."""
-    R = qvec_to_rotmat(qvec)
-    return -R.T @ np.asarray(tvec, np.float64)
-
-
 def write_poses(path: str | Path, poses: dict[str, Pose],
                 prepend_camera_name: bool = False) -> Path:
     """Write ``{name: (qvec wxyz, tvec)}`` (cam_from_world) as ``name qw qx qy qz tx ty tz``.

@@ -1,0 +1,115 @@
+"""Triangulation with fixed poses and incremental mapping (seeded, single-threaded by
+default; the mapper's log always captured, an empty result made explicit)."""
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import pycolmap
+
+from .model import model_from_reconstruction, model_stats
+from .version import captured_log, colmap_logging, set_seed
+
+
+def pipeline_options(options: Mapping | None, num_threads: int, seed: int | None) -> dict:
+    """IncrementalPipelineOptions as a dict: threads and seeds, then ``options`` over them
+    (one level of nested dicts merged); raises ValueError on options COLMAP rejects."""
+    opts: dict = {"num_threads": int(num_threads)}
+    if seed is not None:
+        opts.update({"random_seed": int(seed), "mapper": {"random_seed": int(seed)},
+                     "triangulation": {"random_seed": int(seed)}})
+    for k, v in (options or {}).items():
+        if isinstance(v, Mapping) and isinstance(opts.get(k), Mapping):
+            opts[k] = {**opts[k], **v}
+        else:
+            opts[k] = v
+    try:
+        pycolmap.IncrementalPipelineOptions(opts)
+    except Exception as e:  # pycolmap raises TypeError on unknown keys
+        raise ValueError(f"Invalid COLMAP IncrementalPipelineOptions {dict(options or {})}: "
+                         f"{e}") from None
+    return opts
+
+
+def triangulate_points(model_dir: str | Path, database_path: str | Path, output_dir: str | Path,
+                       image_dir: str | Path | None = None, options: Mapping | None = None,
+                       refine_intrinsics: bool = False, num_threads: int = -1,
+                       seed: int | None = 0, verbose: bool = False) -> Path:
+    """Triangulate the verified matches of ``database_path`` with the fixed poses of the
+    reference ``model_dir`` (ids must mirror, see :func:`create_database_from_model`);
+    write the model (binary) into ``output_dir``. ``options``: IncrementalPipelineOptions."""
+    opts = pipeline_options(options, num_threads, seed)
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    rec = pycolmap.Reconstruction(str(model_dir))
+    set_seed(seed)
+    with colmap_logging(verbose):
+        pycolmap.triangulate_points(rec, str(database_path), str(image_dir or output_dir),
+                                    str(output_dir), clear_points=True, options=opts,
+                                    refine_intrinsics=refine_intrinsics)
+    return output_dir
+
+
+@contextlib.contextmanager
+def _progress_callbacks(stderr_fd: int, num_images: int | None) -> Iterator[dict]:
+    """Mapper callbacks that advance a progress bar on ``stderr_fd`` (none if
+    ``num_images`` is None)."""
+    if num_images is None:
+        yield {}
+        return
+    from tqdm import tqdm
+    stream = os.fdopen(os.dup(stderr_fd), "w")
+    bar = tqdm(total=num_images, desc="Mapping", unit="image", file=stream)
+    try:
+        yield {"initial_image_pair_callback": lambda: bar.update(2),
+               "next_image_callback": lambda: bar.update(1)}
+    finally:
+        bar.close()
+        stream.close()
+
+
+def _write_models(models: Mapping[int, "pycolmap.Reconstruction"], output_dir: Path
+                  ) -> list[tuple[Path, dict]]:
+    out = []
+    for idx, rec in models.items():
+        d = output_dir / str(idx)
+        d.mkdir(exist_ok=True)
+        rec.write(str(d))
+        out.append((d, model_stats(model_from_reconstruction(rec, d, with_points2D=False))))
+    out.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"], str(x[0])))
+    return out
+
+
+def incremental_mapping(database_path: str | Path, output_dir: str | Path,
+                        image_dir: str | Path | None = None, options: Mapping | None = None,
+                        image_names: list[str] | None = None, num_threads: int = 1,
+                        seed: int | None = 0, verbose: bool = False,
+                        progress: bool = False) -> list[tuple[Path, dict]]:
+    """COLMAP incremental mapping. Writes each model to ``output_dir/<k>/`` and COLMAP's log
+    to ``output_dir/colmap.log`` (see :func:`mapping_log_summary`); returns
+    ``[(model_dir, model_stats)]`` sorted by registered images (largest first); an empty
+    list means no model could be built (COLMAP's silent failure made explicit).
+
+    With a ``seed`` and ``num_threads=1`` the result is a function of the database and the
+    options only (identical run after run); more threads make COLMAP's multi-threaded parts
+    (bundle adjustment, RANSAC) free to order their work differently."""
+    opts = pipeline_options(options, num_threads, seed)
+    if image_names:
+        opts["image_names"] = list(image_names)
+    output_dir = Path(output_dir)
+    if output_dir.exists():
+        shutil.rmtree(output_dir)
+    output_dir.mkdir(parents=True)
+    num_images = None
+    if progress:
+        with pycolmap.Database.open(str(database_path)) as db:
+            num_images = db.num_images()
+    set_seed(seed)
+    with captured_log(output_dir / "colmap.log", verbose) as stderr_fd:
+        with _progress_callbacks(stderr_fd, num_images) as callbacks:
+            models = pycolmap.incremental_mapping(str(database_path), str(image_dir or output_dir),
+                                                  str(output_dir), options=opts, **callbacks)
+    return _write_models(models, output_dir)
