@@ -1,4 +1,5 @@
-"""casp_hloc.colmap.mapping: incremental mapping from exact matches, and its explicit empty result."""
+"""casp_hloc.colmap.mapping: incremental mapping from exact matches, and its explicit empty
+result (triangulation: test_colmap_verification.py)."""
 import pytest
 
 from casp_hloc import colmap
