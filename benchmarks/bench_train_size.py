@@ -98,14 +98,14 @@ def epipolar_errors(k0: np.ndarray, k1: np.ndarray, v0: View, v1: View) -> np.nd
 
 
 # ---------------------------------------------------------------------------- scenes
-def scenes(outputs: Path, sacre_pairs: int) -> list[dict]:
+def scenes(outputs: Path, sacre_pairs: int, strecha_step: int = 1) -> list[dict]:
     out = []
     for name in ("fountain-P11", "Herz-Jesus-P8"):
         d = SHARED / "data" / "multiview_strecha" / name
         views = strecha_views(d)
         names = sorted(views)
         out.append({"name": name, "images": d / "images", "views": views,
-                    "pairs": list(zip(names[:-1], names[1:]))})
+                    "pairs": list(zip(names[:-1], names[1:]))[::strecha_step]})
     images = SHARED / "datasets" / "sacre_coeur" / "mapping"
     model = sacre_coeur_sift_model(images, outputs / "sacre_coeur_sift")
     views, covis = colmap_views(model)
@@ -192,6 +192,8 @@ def main(argv=None) -> dict:
     p.add_argument("--train_sizes", type=int, nargs="+", default=[192, 256, 320, 384, 832])
     p.add_argument("--sizes", type=int, nargs="+", default=[640, 832, 1024, 1280])
     p.add_argument("--sacre_pairs", type=int, default=10)
+    p.add_argument("--strecha_step", type=int, default=1,
+                   help="every n-th consecutive Strecha pair (1: all)")
     p.add_argument("--px", type=float, default=4.0, help="epipolar distance of a correct match (px)")
     p.add_argument("--cmp", action="store_true", help="also homography_cmp AUC at 640 px per train_size")
     p.add_argument("--threads", type=int, default=1)
@@ -202,7 +204,7 @@ def main(argv=None) -> dict:
 
     torch.set_num_threads(args.threads)
     args.outputs.mkdir(parents=True, exist_ok=True)
-    scene_list = scenes(args.outputs, args.sacre_pairs)
+    scene_list = scenes(args.outputs, args.sacre_pairs, args.strecha_step)
     rows = sweep(args.weights, args.train_sizes, args.sizes, scene_list, args.px)
     result = {"weights": args.weights, "px": args.px, "rows": rows,
               "scenes": {s["name"]: {"pairs": [" ".join(x) for x in s["pairs"]],
