@@ -1,5 +1,6 @@
-"""Real data without CasP weights: COLMAP SIFT written as hloc files (casp_hloc.match_sift) fed to
-``reconstruct --features --matches`` on the 10 sacre_coeur photos and on a Strecha scene."""
+"""Real data: COLMAP SIFT written as hloc files (casp_hloc.match_sift) fed to ``reconstruct
+--features --matches`` on the 10 sacre_coeur photos and on a Strecha scene, and ``reconstruct``
+with the shipped CasP weights on sacre_coeur."""
 from __future__ import annotations
 
 import json
@@ -98,3 +99,22 @@ def test_sift_baseline_on_sacre_coeur(shared_dir, tmp_path):
     best = res["models"][0][1]
     assert best["num_reg_images"] >= 9 and best["mean_reprojection_error"] < 1.0
     assert set(res["timings"]) == {"extract", "match", "mapping"}
+
+
+def test_sacre_coeur_with_the_shipped_weights_registers_nine_or_more(shared_dir, tmp_path):
+    """The shipped weights run with the positional rule they were trained with (train_size 256):
+    ``reconstruct`` with the default conf and no overrides maps the 10 real photos (with the
+    official 832 rule it registered 2)."""
+    from casp_hloc.weights import DEFAULT_WEIGHTS, resolve_weights
+
+    images = shared_dir / "datasets" / "sacre_coeur" / "mapping"
+    if not images.is_dir():
+        pytest.skip(f"{images} not available")
+    try:
+        resolve_weights(DEFAULT_WEIGHTS)
+    except FileNotFoundError as e:
+        pytest.skip(f"no shipped weights: {e}")
+    sfm = reconstruct.main(images, tmp_path / "o")
+    s = json.loads((sfm / "summary.json").read_text())
+    assert s["num_reg_images"] >= 9, s
+    assert s["num_points3D"] >= 1000 and s["mean_reprojection_error"] < 1.5
