@@ -239,14 +239,11 @@ def test_reconstruct_runs_match_pairs(setup, tmp_path):
 
 @pytest.mark.slow
 def test_reconstruct_with_shipped_weights(setup, tmp_path):
-    from casp_hloc.weights import DEFAULT_WEIGHTS, WEIGHTS, resolve_weights
+    from casp_hloc.weights import DEFAULT_WEIGHTS, resolve_weights
     try:
         resolve_weights(DEFAULT_WEIGHTS)
     except Exception as e:  # weights not shipped yet
         pytest.skip(f"no shipped weights: {e}")
-    if WEIGHTS[DEFAULT_WEIGHTS].preliminary:
-        pytest.skip("the shipped weights are marked preliminary (under-trained, see "
-                    "casp_hloc/weights/README.md); this check runs once they are not")
     d, views, tracks, params = setup
     out = reconstruct.main(d / "images", tmp_path / "o",
                            conf={**FAST, "matcher": _matcher_conf(resize_max=320)},
