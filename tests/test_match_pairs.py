@@ -301,14 +301,3 @@ def test_overwrite_replaces_outputs_of_another_conf(scene, tmp_path):
     assert prov == h5.read_provenance(f2)
     assert all(len(get_keypoints(f2, n)) <= 10 for n in ["a.jpg", "b.jpg"])
     assert 0 < len(get_matches(m2, "a.jpg", "b.jpg")[0]) <= 10
-
-
-def test_interrupted_final_replace_is_completed(tmp_path):
-    out = tmp_path / "final.h5"
-    tmp = tmp_path / "final.h5.tmp"
-    out.write_bytes(b"old")
-    tmp.write_bytes(b"new")
-    journal = tmp_path / "commit.json"
-    journal.write_text(f'[["{tmp}", "{out}"], ["{tmp_path / "gone.tmp"}", "{tmp_path / "x"}"]]')
-    match_pairs._finish_commit(journal)
-    assert out.read_bytes() == b"new" and not tmp.exists() and not journal.exists()

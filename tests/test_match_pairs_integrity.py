@@ -179,7 +179,7 @@ def test_damaged_journal_is_treated_as_absent(tmp_path, caplog):
     assert f.exists() and m.exists() and "damaged commit journal" in caplog.text
     journal = tmp_path / "j.json"
     journal.write_text('[["/x/a.tmp", "/x/')  # torn
-    match_pairs._finish_commit(journal)
+    io.finish_commit(journal)
     assert not journal.exists()
 
 

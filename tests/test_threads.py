@@ -8,8 +8,8 @@ import cv2
 import pytest
 import torch
 
-from casp_hloc import match_pairs
-from casp_hloc.utils import cpu
+from casp_hloc import match_pairs, match_raw
+from casp_hloc.utils import cpu, workers
 from test_match_pairs import small_conf, write_images
 
 
@@ -23,7 +23,7 @@ class _ThreadCounts(torch.utils.data.Dataset):
 
 def test_workers_use_one_thread_each():
     torch.set_num_threads(2)
-    got = list(match_pairs._loader(_ThreadCounts(), 1))
+    got = list(workers.loader(_ThreadCounts(), 1))
     assert got == [(1, 1), (1, 1)]
     assert torch.get_num_threads() == 2  # the main process is untouched by the workers
 
@@ -45,13 +45,13 @@ def test_matching_runs_with_the_configured_threads(tmp_path, monkeypatch, thread
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.jpg b.jpg\n")
     seen = []
-    original = match_pairs._match
+    original = match_raw.match_batches
 
     def spy(*args, **kwargs):
         seen.append(torch.get_num_threads())
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(match_pairs, "_match", spy)
+    monkeypatch.setattr(match_raw, "match_batches", spy)
     torch.set_num_threads(3 - threads)  # the other count: the run must change it
     match_pairs.main(small_conf(num_threads=threads), pairs, tmp_path / "images",
                      tmp_path / "out", weights="random")
@@ -87,6 +87,6 @@ def test_loaders_fork_their_workers_from_one_server():
     import os
 
     assert match_pairs.worker_context().get_start_method() == "forkserver"
-    first = list(match_pairs._loader(_ParentPid(), 1))
-    second = list(match_pairs._loader(_ParentPid(), 1))
+    first = list(workers.loader(_ParentPid(), 1))
+    second = list(workers.loader(_ParentPid(), 1))
     assert first == second and first[0] != os.getpid()

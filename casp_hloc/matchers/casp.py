@@ -12,7 +12,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
-from typing import Any, Sequence
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -26,6 +27,50 @@ from ..weights import (OFFICIAL_TRAIN_SIZE, infer_model_name, inference_settings
                        load_checkpoint, resolve_weights, sha256sum)
 
 logger = logging.getLogger("casp_hloc")
+
+
+@dataclass(frozen=True)
+class Preprocessor:
+    """CasP's input rule, picklable (DataLoader workers call it; no model inside): images are
+    resized by ``resize_max`` / ``resize_force`` (:func:`casp_hloc.utils.image.network_size`) and
+    every network side must lie in [``MIN_NETWORK_SIDE``, ``max_side``] (the network's limit)."""
+    resize_max: int | None
+    resize_force: bool
+    max_side: int
+
+    def network_size(self, width: int, height: int) -> tuple[int, int]:
+        """(W, H) fed to the network for an image of ``width`` x ``height`` (unchecked)."""
+        return network_size(width, height, self.resize_max, resize_force=self.resize_force)
+
+    def fits(self, size: tuple[int, int]) -> bool:
+        """The network-size rule: whether CasP accepts an input of ``size`` (W, H)."""
+        return fits_network(size, self.max_side)
+
+    def check_sizes(self, sizes: Mapping[str, tuple[int, int]]) -> dict[str, tuple[int, int]]:
+        """Network size of every image of ``sizes`` (name -> (width, height)); raises one error
+        listing the images CasP cannot take."""
+        net = {name: self.network_size(*size) for name, size in sizes.items()}
+        bad = [f"{n} ({sizes[n][0]}x{sizes[n][1]} -> {net[n][0]}x{net[n][1]})" for n in net
+               if not self.fits(net[n])]
+        if bad:
+            raise ValueError(f"{len(bad)} image(s) cannot be fed to CasP at resize_max="
+                             f"{self.resize_max} (each network side must be in "
+                             f"[{MIN_NETWORK_SIDE}, {self.max_side}]): " + ", ".join(bad[:20]))
+        return net
+
+    def __call__(self, image: np.ndarray, name: str = "image") -> tuple[np.ndarray, np.ndarray]:
+        """numpy image -> ((h, w) float32 network input, (sx, sy) original/resized scale)."""
+        gray = to_gray_float(image)
+        h, w = gray.shape
+        nw, nh = self.network_size(w, h)
+        if not self.fits((nw, nh)):
+            if min(nw, nh) < MIN_NETWORK_SIDE:
+                raise ValueError(f"{name} is too small for CasP: {w}x{h} becomes {nw}x{nh} at the "
+                                 f"network (each side must be >= {MIN_NETWORK_SIDE} after flooring "
+                                 f"to a multiple of {NETWORK_FACTOR})")
+            raise ValueError(f"{name} is too large for CasP: {w}x{h} -> {nw}x{nh}; the long "
+                             f"side must be <= {self.max_side} (set resize_max)")
+        return resize_gray(gray, (nw, nh)), np.array([w / nw, h / nh], np.float32)
 
 
 class CasPMatcher:
@@ -106,19 +151,16 @@ class CasPMatcher:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     # ------------------------------------------------------------------ preprocessing
+    @property
+    def preprocessor(self) -> Preprocessor:
+        """This matcher's input rule (its conf's resize rule, its network's size limit), as a
+        picklable object that DataLoader workers can call."""
+        return Preprocessor(self.conf["resize_max"], self.conf["resize_force"],
+                            self.model.max_side)
+
     def prepare(self, image: np.ndarray, name: str = "image") -> tuple[np.ndarray, np.ndarray]:
         """numpy image -> ((h, w) float32 network input, (sx, sy) original/resized scale)."""
-        gray = to_gray_float(image)
-        h, w = gray.shape
-        nw, nh = network_size(w, h, self.conf["resize_max"], resize_force=self.conf["resize_force"])
-        if not fits_network((nw, nh), self.model.max_side):
-            if min(nw, nh) < MIN_NETWORK_SIDE:
-                raise ValueError(f"{name} is too small for CasP: {w}x{h} becomes {nw}x{nh} at the "
-                                 f"network (each side must be >= {MIN_NETWORK_SIDE} after flooring "
-                                 f"to a multiple of {NETWORK_FACTOR})")
-            raise ValueError(f"{name} is too large for CasP: {w}x{h} -> {nw}x{nh}; the long "
-                             f"side must be <= {self.model.max_side} (set resize_max)")
-        return resize_gray(gray, (nw, nh)), np.array([w / nw, h / nh], np.float32)
+        return self.preprocessor(image, name)
 
     # ------------------------------------------------------------------ matching
     def _autocast(self):

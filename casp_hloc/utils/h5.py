@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import Iterable, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -65,9 +65,14 @@ def _file_name(hfile) -> str:
 
 
 # ------------------------------------------------------------------------------------ pair keys
+def flat_name(name: str) -> str:
+    """An image name as it stands in a pair key: hloc flattens ``/`` to ``-``."""
+    return name.replace("/", "-")
+
+
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
     """hloc's pair key: both names with ``/`` flattened to ``-``, joined by ``separator``."""
-    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+    return separator.join((flat_name(name0), flat_name(name1)))
 
 
 def names_to_pair_old(name0: str, name1: str) -> str:
@@ -123,6 +128,32 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         f"Could not find pair {(name0, name1)} in {_file_name(hfile)} under any of the keys "
         f"{[k for k, _ in candidates]}. Maybe you matched with a different list of pairs?"
     )
+
+
+def check_pair_keys(pairs: Sequence[tuple[str, str]], source) -> None:
+    """Refuse two pairs that share a matches key (hloc's pair keys flatten ``/`` to ``-``, so
+    ``a.jpg sub/x.jpg`` and ``a.jpg sub-x.jpg`` would overwrite each other), naming both."""
+    owner: dict[str, tuple[str, str]] = {}
+    for a, b in pairs:
+        keys = {names_to_pair(a, b), names_to_pair(b, a)}
+        if len(keys) == 1:
+            raise ValueError(f"{source}: the names of pair '{a} {b}' flatten to the same key "
+                             f"{next(iter(keys))!r} in both orders (hloc flattens '/' to '-' in "
+                             "pair keys), so its orientation would be lost: rename one image")
+        for key in keys:
+            other = owner.get(key)
+            if other is not None and other != (a, b):
+                raise ValueError(
+                    f"{source}: pairs '{other[0]} {other[1]}' and '{a} {b}' map to the same "
+                    f"matches key {key!r} (hloc flattens '/' to '-' in pair keys); rename one "
+                    "of the images")
+            owner[key] = (a, b)
+
+
+def has_groups(path) -> bool:
+    """Whether the file holds anything at all (a group or a dataset at its root)."""
+    with open_h5(path) as hfile:
+        return len(hfile.keys()) > 0
 
 
 def list_h5_names(path) -> list[str]:
@@ -212,6 +243,19 @@ def read_image_size(path, name: str) -> tuple[int, int] | None:
     return w, h
 
 
+def find_features(paths: Iterable, names: set[str]) -> dict[str, tuple]:
+    """(keypoints, scores, image_size) of the images of ``names`` found in the features files
+    ``paths`` (the first file that has an image wins)."""
+    found: dict[str, tuple] = {}
+    for path in paths:
+        with open_h5(path) as hfile:
+            for name in sorted(names - set(found)):
+                if has_keypoints(hfile, name):
+                    found[name] = (read_keypoints(hfile, name), read_scores(hfile, name),
+                                   read_image_size(hfile, name))
+    return found
+
+
 # ------------------------------------------------------------------------------------ matches
 def write_matches(path, name0: str, name1: str, matches0: np.ndarray, scores0: np.ndarray,
                   num_keypoints1: int | None = None) -> None:
@@ -272,6 +316,21 @@ def pad_matches(path, key: str, num_keypoints0: int) -> bool:
     return True
 
 
+def pad_pairs_of(path, num_keypoints0: Mapping[str, int]) -> None:
+    """:func:`pad_matches` every stored pair whose first image is a name of ``num_keypoints0``
+    (its new keypoint count): their ``matches0`` stay full length when that image gained
+    keypoints."""
+    flat = {flat_name(name): name for name in num_keypoints0}
+    with open_h5(path, "a") as hfile:
+        for top, name in flat.items():
+            if not isinstance(hfile.get(top), h5py.Group):
+                continue
+            for sub in list(hfile[top].keys()):
+                key = f"{top}/{sub}"
+                if MATCHES0 in hfile[key]:
+                    pad_matches(hfile, key, num_keypoints0[name])
+
+
 def get_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) int64 [index in name0, index in name1] and (M,) float32 scores, either stored order."""
     with open_h5(path) as hfile:
@@ -299,6 +358,13 @@ def has_pair(path, name0: str, name1: str) -> bool:
         except ValueError:
             return False
     return True
+
+
+def stored_pairs(path, pairs: Sequence[tuple[str, str]]) -> set[int]:
+    """Indices of the ``pairs`` stored in ``path`` (:func:`has_pair`: either order or key
+    format; raises :class:`PairKeyCollision` when a key holds another pair than the one asked)."""
+    with open_h5(path) as hfile:
+        return {i for i, (a, b) in enumerate(pairs) if has_pair(hfile, a, b)}
 
 
 # ------------------------------------------------------------------------------------ provenance

@@ -5,6 +5,10 @@ A file is written under a temporary name in the directory of its final path, flu
 is ``fsync``-ed so that the rename itself survives a power loss. A reader therefore sees either the
 old or the new content, never a mix or an empty file; :func:`read_json` additionally treats an
 empty or torn JSON file (left by a writer that did not use this module) as absent.
+
+Several files are published together through a commit journal (:func:`commit`): the list of
+(temporary, final) paths is written durably first, then the renames are done; a run killed
+between them completes them with :func:`finish_commit` when it starts again.
 """
 from __future__ import annotations
 
@@ -15,7 +19,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 logger = logging.getLogger("casp_hloc")
 
@@ -129,6 +133,36 @@ def atomic_path(final: str | Path, tag: str = "") -> Iterator[Path]:
     with temp_path(final, tag) as tmp:
         yield tmp
         publish(tmp, final)
+
+
+def commit(journal: str | Path, moves: Sequence[tuple[Path, Path]]) -> None:
+    """Replace each final path of ``moves`` by its finished (fsync-ed) temporary file, as one
+    step: the journal lists them durably first, so a kill during the renames leaves a journal
+    that :func:`finish_commit` completes."""
+    write_json(journal, [[str(tmp), str(final)] for tmp, final in moves])
+    finish_commit(journal)
+
+
+def finish_commit(journal: str | Path) -> None:
+    """Complete an interrupted :func:`commit` (outputs are only ever changed by os.replace of
+    fsync-ed temporary files listed, durably, in the journal first); no journal: nothing to do."""
+    journal = Path(journal)
+    entries = read_json(journal, "commit journal")
+    if entries is None:
+        if journal.exists():  # empty / torn: the replace never started, the outputs are intact
+            journal.unlink()
+        return
+    valid = isinstance(entries, list) and all(
+        isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) for x in e) for e in entries)
+    if not valid:
+        logger.warning("Ignoring the malformed commit journal %s", journal)
+        journal.unlink()
+        return
+    for tmp, final in entries:
+        if Path(tmp).exists():
+            replace(tmp, final)
+    journal.unlink()
+    fsync_dir(journal.parent)
 
 
 def free_bytes(directory: str | Path) -> int:

@@ -1,0 +1,161 @@
+"""Stage 1 of match_pairs: pairs -> raw store (:mod:`casp_hloc.utils.raw_matches`).
+
+Images are checked (every one exists and decodes; all problems listed before any matching) and
+their network sizes checked against CasP's limits; pairs are matched in deterministic batches of
+pairs whose network sizes agree, decoded and resized by DataLoader workers while the model runs.
+Each batch is appended to the raw store and fsync'ed, so a rerun skips the finished batches.
+Under torchrun every rank matches its share of the batches into its own log of the store.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tqdm import tqdm
+
+from .match_job import MatchJob, Pair
+from .matchers import CasPMatcher
+from .matchers.casp import Preprocessor
+from .utils.distributed import Dist
+from .utils.image import read_image
+from .utils.raw_matches import RawStore
+from .utils.workers import loader
+
+logger = logging.getLogger("casp_hloc")
+
+_PRELOAD = (__name__,)  # the workers unpickle the datasets of this module
+
+
+class _SizeDataset(torch.utils.data.Dataset):
+    """Decodes each image once: (name, (width, height)) or (name, error message)."""
+
+    def __init__(self, names: Sequence[str], image_dir: Path):
+        self.names, self.image_dir = list(names), image_dir
+
+    def __len__(self):
+        return len(self.names)
+
+    def __getitem__(self, i):
+        name = self.names[i]
+        try:
+            image = read_image(self.image_dir / name, grayscale=True)
+        except (OSError, ValueError) as err:
+            return name, str(err)
+        return name, (int(image.shape[1]), int(image.shape[0]))
+
+
+class _BatchDataset(torch.utils.data.Dataset):
+    """One item = one batch of pairs, decoded and resized for the network (workers)."""
+
+    def __init__(self, batches: list[list[int]], pairs: Sequence[Pair], image_dir: Path,
+                 prepare: Preprocessor):
+        self.batches, self.pairs, self.image_dir, self.prepare = batches, pairs, image_dir, prepare
+
+    def __len__(self):
+        return len(self.batches)
+
+    def __getitem__(self, i):
+        cache: dict[str, tuple] = {}
+        items = []
+        for p in self.batches[i]:
+            for name in self.pairs[p]:
+                if name not in cache:
+                    image = read_image(self.image_dir / name, grayscale=True)
+                    cache[name] = self.prepare(image, name)
+            a, b = self.pairs[p]
+            items.append((p, *cache[a], *cache[b]))
+        return items
+
+
+def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: int
+                ) -> dict[str, tuple[int, int]]:
+    """(width, height) of every image of ``names`` (each rank decodes its share); raises listing
+    the missing images, then the unreadable ones."""
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        shown = "\n  ".join(missing[:50]) + ("\n  ..." if len(missing) > 50 else "")
+        raise FileNotFoundError(f"{len(missing)} image(s) of the pairs are missing in "
+                                f"{image_dir}:\n  {shown}")
+    mine = list(names)[dist.rank::dist.world]
+    found = {}
+    for name, value in tqdm(loader(_SizeDataset(mine, image_dir), num_workers, _PRELOAD),
+                            total=len(mine), desc="check images", disable=dist.rank != 0,
+                            mininterval=2):
+        found[name] = value
+    merged: dict = {}
+    for part in dist.gather(found):
+        merged.update(part)
+    bad = {n: v for n, v in merged.items() if isinstance(v, str)}
+    if bad:
+        raise ValueError(f"{len(bad)} image(s) cannot be read:\n  " +
+                         "\n  ".join(f"{v}" for v in list(bad.values())[:50]))
+    return {n: tuple(merged[n]) for n in names}
+
+
+def make_batches(pairs: Sequence[Pair], sizes, batch_size: int) -> list[list[int]]:
+    """Deterministic batches: pairs grouped by network sizes (file order within a group)."""
+    groups: dict[tuple, list[int]] = {}
+    for p, (a, b) in enumerate(pairs):
+        groups.setdefault((sizes[a], sizes[b]), []).append(p)
+    batches = []
+    for key in sorted(groups):
+        idx = groups[key]
+        batches += [idx[i:i + batch_size] for i in range(0, len(idx), batch_size)]
+    return batches
+
+
+def open_store(job: MatchJob, matcher: CasPMatcher) -> RawStore:
+    """The raw store of this matcher: rank 0 creates (or clears) it, then every rank opens it."""
+    dist = job.dist
+    store = RawStore(job.raw_dir, matcher.fingerprint,
+                     {"weights": matcher.weights_id, "model": matcher.conf},
+                     overwrite=job.overwrite and dist.rank == 0) if dist.rank == 0 else None
+    dist.barrier()
+    if store is None:
+        store = RawStore(job.raw_dir, matcher.fingerprint)
+    return store
+
+
+def match(job: MatchJob, matcher: CasPMatcher) -> RawStore:
+    """Match this rank's batches of ``job.fed`` that the raw store lacks; returns the store."""
+    net = matcher.preprocessor.check_sizes(job.sizes)
+    batches = make_batches(job.fed, net, int(job.conf["batch_size"]))
+    store = open_store(job, matcher)
+    dist = job.dist
+    index = store.index()
+    mine = [b for k, b in enumerate(batches) if k % dist.world == dist.rank
+            and not all(job.fed[p] in index for p in b)]
+    n_pairs = sum(len(b) for b in mine)
+    logger.info("Rank %d/%d: matching %d pairs in %d batches (%d pairs done before)", dist.rank,
+                dist.world, n_pairs, len(mine), sum(pair in index for pair in job.fed))
+    if mine:
+        match_batches(job, matcher, store, mine)
+    return store
+
+
+def match_batches(job: MatchJob, matcher: CasPMatcher, store: RawStore,
+                  batches: list[list[int]]) -> None:
+    """Run the network over ``batches`` (indices into ``job.fed``), one durable commit each."""
+    dataset = _BatchDataset(batches, job.fed, job.image_dir, matcher.preprocessor)
+    dist = job.dist
+    start = time.time()
+    count = 0
+    store.open_writer(dist.rank)
+    try:
+        bar = tqdm(loader(dataset, int(job.conf["num_workers"]), _PRELOAD), total=len(batches),
+                   desc="match pairs", disable=dist.rank != 0, mininterval=2)
+        for items in bar:
+            results = matcher.match_prepared([it[1:] for it in items])
+            for (p, _, s0, _, s1), res in zip(items, results):
+                a, b = job.fed[p]
+                store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"], s0, s1)
+            store.commit()  # the batch is durable: a kill now loses nothing of it
+            count += len(items)
+    finally:
+        store.close()
+    elapsed = time.time() - start
+    logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s)", dist.rank, count, elapsed,
+                count / max(elapsed, 1e-9))
