@@ -186,7 +186,6 @@ def run(job: MatchJob, matcher: CasPMatcher) -> None:
     """The two stages of a planned job: pairs -> raw store (every rank), raw store -> features +
     matches files (rank 0, once every rank is done)."""
     store = match_raw.match(job, matcher)
-    del matcher
     job.dist.barrier()
     if job.dist.rank == 0:
         match_write.write(job, store)

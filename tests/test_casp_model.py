@@ -541,3 +541,29 @@ def test_head_split_cell_attention_equals_gathered_attention():
     # gather_cells itself: cell (b, l) rank r member m is cells[b, priors[b, l, r], m]
     cells = gather_cells(kc, priors)
     assert torch.equal(cells[1, 4, 4 * 2 + 3], kc[1, priors[1, 4, 2], 3])
+
+
+def test_preprocessor_is_the_matchers_one_picklable_size_rule():
+    import pickle
+
+    from casp_hloc.matchers.casp import Preprocessor
+
+    m = CasPMatcher("random", resize_max=160)
+    prep = m.preprocessor
+    assert prep == Preprocessor(160, False, m.model.max_side)
+    assert pickle.loads(pickle.dumps(prep)) == prep  # DataLoader workers get a copy
+    image = np.zeros((128, 313), np.uint8)
+    got, want = prep(image, "x"), m.prepare(image, "x")
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert got[0].shape == (64, 160)
+    sizes = {"ok.jpg": (313, 128), "tiny.jpg": (60, 40)}
+    with pytest.raises(ValueError, match=r"^1 image\(s\) cannot be fed to CasP at resize_max=160 "
+                                         r"\(each network side must be in \[64, \d+\]\): "
+                                         r"tiny.jpg \(60x40 -> 32x32\)$"):
+        prep.check_sizes(sizes)
+    assert prep.check_sizes({"ok.jpg": (313, 128)}) == {"ok.jpg": (160, 64)}
+    with pytest.raises(ValueError, match="tiny is too small for CasP: 60x40 becomes 32x32"):
+        prep(np.zeros((40, 60), np.uint8), "tiny")
+    big = Preprocessor(None, False, m.model.max_side)
+    with pytest.raises(ValueError, match="too large for CasP"):
+        big(np.zeros((100, 4000), np.uint8), "big")

@@ -100,3 +100,28 @@ def test_killed_rank_resumes_identically(single, caplog):
     assert "pairs done before" in log and "(0 pairs done before)" not in log
     assert (out / feats.name).read_bytes() == feats.read_bytes()
     assert (out / matches.name).read_bytes() == matches.read_bytes()
+
+
+def test_one_process_is_rank_0_of_a_world_of_one(monkeypatch):
+    from casp_hloc.utils.distributed import Dist
+
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    dist = Dist()
+    assert (dist.enabled, dist.rank, dist.world, dist.device()) == (False, 0, 1, None)
+    assert dist.gather({"x": 1}) == [{"x": 1}]
+    dist.barrier()
+    dist.close()
+
+
+def test_own_outputs_refuses_a_second_owner(tmp_path, monkeypatch):
+    from casp_hloc.utils import io
+    from casp_hloc.utils.distributed import Dist, own_outputs
+
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
+    outputs = [tmp_path / "o" / "f.h5", tmp_path / "o" / "m.h5"]
+    with own_outputs(outputs, Dist(), "test run"):
+        assert all(p.with_name(p.name + ".lock").exists() for p in outputs)
+        with pytest.raises(io.OutputsBusyError, match="Another test run"):
+            with own_outputs(outputs, Dist(), "test run"):
+                pass
+    assert not (tmp_path / "o").exists()  # lock files and the folder made for them are gone

@@ -137,3 +137,38 @@ def test_long_matches_are_compressed_and_readable(tmp_path):
     assert path.stat().st_size < m0.nbytes
     m, _ = hloc_get_matches(path, "b", "a")
     assert m.tolist() == [[i, 50 * i] for i in range(100)]
+
+
+def test_pair_key_rules_refuse_colliding_pairs():
+    assert h5.flat_name("db/sub/1.jpg") == "db-sub-1.jpg"
+    h5.check_pair_keys([("a.jpg", "sub/x.jpg"), ("a.jpg", "b.jpg"), ("b.jpg", "sub/x.jpg")], "p")
+    with pytest.raises(ValueError, match="'a.jpg sub/x.jpg' and 'a.jpg sub-x.jpg'"):
+        h5.check_pair_keys([("a.jpg", "sub/x.jpg"), ("a.jpg", "sub-x.jpg")], "pairs.txt")
+    with pytest.raises(ValueError, match="in both orders"):
+        h5.check_pair_keys([("a/b", "a-b")], "pairs.txt")
+
+
+def test_stored_pairs_features_and_padding_of_grown_images(tmp_path):
+    feats, matches = tmp_path / "f.h5", tmp_path / "m.h5"
+    with h5py.File(matches, "w"):
+        pass
+    assert not h5.has_groups(matches)
+    h5.write_matches(matches, "db/1.jpg", "q.jpg", np.array([1, -1]), np.array([0.5, 0.0]))
+    h5.write_matches(matches, "q.jpg", "db/1.jpg", np.array([0]), np.array([0.5]))
+    assert h5.has_groups(matches)
+    pairs = [("q.jpg", "db/1.jpg"), ("db/1.jpg", "x.jpg"), ("db/1.jpg", "q.jpg")]
+    assert h5.stored_pairs(matches, pairs) == {0, 2}
+    h5.pad_pairs_of(matches, {"db/1.jpg": 4})
+    m, _ = h5.get_matches(matches, "db/1.jpg", "q.jpg")
+    with h5py.File(matches, "r") as f:
+        assert f["db-1.jpg/q.jpg/matches0"][()].tolist() == [1, -1, -1, -1]
+        assert f["q.jpg/db-1.jpg/matches0"][()].tolist() == [0]  # another first image
+        assert h5.stored_pair_names(f, "db-1.jpg/q.jpg") == ("db/1.jpg", "q.jpg")
+    assert m.tolist() == [[0, 1]]
+    h5.write_features(feats, "db/1.jpg", np.ones((2, 2)), np.ones(2), (8, 6))
+    other = tmp_path / "g.h5"
+    h5.write_features(other, "db/1.jpg", np.zeros((3, 2)), np.ones(3), (8, 6))
+    h5.write_features(other, "q.jpg", np.zeros((1, 2)), np.ones(1), (5, 5))
+    found = h5.find_features([feats, other], {"db/1.jpg", "q.jpg", "none.jpg"})
+    assert sorted(found) == ["db/1.jpg", "q.jpg"] and len(found["db/1.jpg"][0]) == 2  # first wins
+    assert found["q.jpg"][2] == (5, 5)
