@@ -54,8 +54,8 @@ from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
 from .utils.pixels import resized_to_original
-from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
-                                 write_outputs)
+from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
+                              write_outputs)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, confs, argv)
+    return localizer_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

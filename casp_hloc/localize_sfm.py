@@ -48,8 +48,8 @@ from .conf import merge, to_json
 from .utils import h5
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
-from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
-                                 write_outputs)
+from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
+                              write_outputs)
 from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, confs, argv)
+    return localizer_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

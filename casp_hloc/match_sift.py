@@ -30,8 +30,8 @@ import numpy as np
 from tqdm import tqdm
 
 from . import colmap
-from .conf import merge, parse_overrides, to_json
-from .utils import h5
+from .conf import merge, parse_overrides
+from .utils import h5, records
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 from .utils.image import list_images, read_image
 from .utils.parsers import parse_image_list, parse_pairs
@@ -103,9 +103,8 @@ def main(image_dir: Path, features: Path, matches: Path, pairs: Path | None = No
             old = h5.read_provenance(path)
             if overwrite:
                 path.unlink()
-            elif old is not None and old.get("conf") != record["conf"]:
-                raise ValueError(f"{path} was made with another SIFT conf ({to_json(old)}); pass "
-                                 "overwrite=True / --overwrite")
+            elif old is not None:
+                records.refuse_changed(old, record, path, keys=("conf",))
     features.parent.mkdir(parents=True, exist_ok=True)
     matches.parent.mkdir(parents=True, exist_ok=True)
     extract = None

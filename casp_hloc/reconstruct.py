@@ -46,7 +46,7 @@ from pathlib import Path
 from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .triangulation import import_features_and_matches, move_model
-from .utils import io, viz
+from .utils import io, records, viz
 from .utils.image import list_images
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
@@ -232,14 +232,11 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
               "matches": str(matches) if matches else None, "camera_mode": camera_mode,
               "camera_model": camera_model, "camera_params": camera_params,
               "weights": weights, "num_images": len(names)}
-    if summary_path.exists() and not overwrite:
-        old = json.loads(summary_path.read_text())
-        if old.get("conf") != json.loads(to_json(conf)) or old.get("inputs") != inputs:
-            raise ValueError(f"{sfm_dir} holds a reconstruction made with another conf or inputs "
-                             f"(see {summary_path}); pass overwrite=True / --overwrite")
-        if old.get("status") == "ok" and (sfm_dir / "images.bin").exists():
-            logger.info("Reconstruction already done in %s; skipping.", sfm_dir)
-            return sfm_dir
+    old = records.check_record(summary_path, {"conf": conf, "inputs": inputs}, overwrite,
+                               subject=sfm_dir, keys=("conf", "inputs"))
+    if old is not None and old.get("status") == "ok" and (sfm_dir / "images.bin").exists():
+        logger.info("Reconstruction already done in %s; skipping.", sfm_dir)
+        return sfm_dir
     logger.info("Reconstruct conf: %s", to_json(conf))
     colmap.check_version()
     timings: dict[str, float] = {}

@@ -25,7 +25,7 @@ import numpy as np
 
 from . import colmap
 from .conf import merge, parse_overrides, to_json
-from .utils import h5, io
+from .utils import h5, io, records
 from .utils.parsers import parse_pairs, write_pairs
 from .utils.cli import parse_args, run as run_cli_main
 
@@ -146,13 +146,9 @@ def move_model(src: Path, dst: Path) -> None:
 
 
 def _check_resume(record: Path, conf: dict, inputs: dict, overwrite: bool) -> dict | None:
-    if not record.exists() or overwrite:
-        return None
-    old = json.loads(record.read_text())
-    if old.get("conf") != json.loads(to_json(conf)) or old.get("inputs") != inputs:
-        raise ValueError(f"{record.parent} holds a result made with another conf or other inputs "
-                         f"(see {record}); pass overwrite=True / --overwrite to replace it")
-    if all((record.parent / f).exists() for f in MODEL_FILES[:3]):
+    old = records.check_record(record, {"conf": conf, "inputs": inputs}, overwrite,
+                               subject=record.parent, keys=("conf", "inputs"))
+    if old is not None and all((record.parent / f).exists() for f in MODEL_FILES[:3]):
         return old
     return None
 
@@ -247,8 +243,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                 "mean reprojection error %.3f px.", stats["num_points3D"],
                 stats["num_observations"], stats["mean_track_length"],
                 stats["mean_reprojection_error"])
-    out = {"conf": json.loads(to_json(conf)), "inputs": inputs, "stats": stats}
-    io.write_json(record, out, indent=2, default=str)
+    records.write_record(record, {"conf": records.jsonable(conf), "inputs": inputs, "stats": stats})
     return sfm_dir
 
 

@@ -207,7 +207,7 @@ def test_strecha_triangulate_and_localize_with_sift(shared_dir, tmp_path):
 
 
 def test_pnp_threshold_is_checked_against_the_image_size(caplog):
-    from casp_hloc.utils.localization import log_pnp_threshold
+    from casp_hloc.localize_common import log_pnp_threshold
     with caplog.at_level("INFO", logger="casp_hloc"):
         log_pnp_threshold(12.0, [1600, 1600, 1200], 10)  # hloc's Aachen threshold: fine
     assert "0.75% of the median query size" in caplog.text and "WARNING" not in caplog.text
@@ -219,7 +219,7 @@ def test_pnp_threshold_is_checked_against_the_image_size(caplog):
 
 def test_estimate_pose_status_ladder():
     from casp_hloc.synthetic import intrinsics, look_at
-    from casp_hloc.utils.localization import estimate_pose
+    from casp_hloc.localize_common import estimate_pose
     from casp_hloc.utils.pixels import colmap_to_hloc
 
     rng = np.random.default_rng(0)

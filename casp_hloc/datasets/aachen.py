@@ -112,10 +112,9 @@ def check_layout(dataset: Path) -> dict:
             "num_points3D": _num_points3D(model)}
 
 
-if __name__ == "__main__":  # the generator's former command
-    from .mini_aachen import cli
-    from ..utils.cli import run as run_cli_main
+if __name__ == "__main__":  # the generator's former command, run by name (no import of it)
+    import runpy
 
     logger.warning("python -m casp_hloc.datasets.aachen is deprecated; use "
                    "python -m casp_hloc.datasets.mini_aachen")
-    run_cli_main(cli)
+    runpy.run_module("casp_hloc.datasets.mini_aachen", run_name="__main__", alter_sys=True)

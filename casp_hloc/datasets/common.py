@@ -26,9 +26,9 @@ from typing import Any, Callable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from ..utils import io
+from ..utils import image as image_io, io
 from ..utils.pixels import hloc_to_colmap
-from ..utils.poses import rotmat_to_qvec
+from ..utils.poses import rotmat_to_qvec, write_poses
 
 logger = logging.getLogger("casp_hloc")
 
@@ -119,13 +119,7 @@ def photometric(image: np.ndarray, rng: np.random.Generator, gain: float = 1.0, 
 
 def write_image(path: Path, image: np.ndarray, jpeg_quality: int = 92) -> Path:
     """Write an RGB uint8 image (format from the extension; JPEG at ``jpeg_quality``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    jpeg = path.suffix.lower() in (".jpg", ".jpeg")
-    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if jpeg else []
-    if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1]), params):
-        raise OSError(f"Could not write image {path}")
-    return path
+    return image_io.write_image(path, image, jpeg_quality, rgb=True)
 
 
 # ----------------------------------------------------------------------------- COLMAP binary
@@ -194,21 +188,16 @@ def colmap_binary_counts(model_dir: Path) -> dict[str, int]:
     return counts
 
 
-def write_text(path: Path, lines: Sequence[str]) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(line + "\n" for line in lines))
-    return path
+def write_lines(path: Path, lines: Sequence[str]) -> Path:
+    """Write ``lines`` (each ended by a newline) atomically and durably."""
+    return io.write_text(path, "".join(line + "\n" for line in lines))
 
 
-def pose_lines(poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
-    """``basename qw qx qy qz tx ty tz`` lines (cam_from_world R, t), sorted by name."""
-    out = []
-    for name in sorted(poses):
-        R, t = poses[name]
-        vals = np.concatenate([rotmat_to_qvec(R), np.asarray(t, np.float64)])
-        out.append(" ".join([Path(name).name] + [f"{v:.10f}" for v in vals]))
-    return out
+def write_pose_file(path: Path, poses: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> Path:
+    """Ground-truth poses ``basename qw qx qy qz tx ty tz`` (cam_from_world R, t; 10 decimals),
+    sorted by name (:func:`casp_hloc.utils.poses.write_poses`)."""
+    return write_poses(path, {name: (rotmat_to_qvec(R), t) for name, (R, t) in poses.items()},
+                       decimals=10)
 
 
 def overlap_scores(scene, query_view, query_depth: np.ndarray, views: Sequence,

@@ -145,10 +145,9 @@ def check_layout(dataset: Path, pairs: list[tuple[str, str]] | None = None) -> d
     return folders
 
 
-if __name__ == "__main__":  # the generator's former command
-    from .mini_inloc import cli
-    from ..utils.cli import run as run_cli_main
+if __name__ == "__main__":  # the generator's former command, run by name (no import of it)
+    import runpy
 
     logger.warning("python -m casp_hloc.datasets.inloc is deprecated; use "
                    "python -m casp_hloc.datasets.mini_inloc")
-    run_cli_main(cli)
+    runpy.run_module("casp_hloc.datasets.mini_inloc", run_name="__main__", alter_sys=True)

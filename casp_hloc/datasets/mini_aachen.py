@@ -28,9 +28,10 @@ import numpy as np
 
 from .aachen import IMAGE_DIRS, MODEL_DIR, QUERY_LISTS
 from .common import (build_variant, default_root, generated_by, generator_parser,
-                     overlap_scores, photometric, pose_lines, write_colmap_binary, write_image,
-                     write_text)
+                     overlap_scores, photometric, write_colmap_binary, write_image, write_lines,
+                     write_pose_file)
 from ..utils.cli import print_main, run as run_cli_main
+from ..utils.parsers import write_pairs
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.aachen"  # the manifest's generator id (kept: caches stay valid)
@@ -188,14 +189,14 @@ def generate(out: Path, variant: Variant) -> dict:
             order = [int(j) for j in np.argsort(-scores, kind="stable")]
             top = order[:variant.num_retrieved - 1]
             distractor = order[-1]
-            pairs += [f"{v.name} {db[j].name}" for j in top + [distractor]]
-        write_text(out / QUERY_LISTS[group], [_camera_line(v) for v in views])
+            pairs += [(v.name, db[j].name) for j in top + [distractor]]
+        write_lines(out / QUERY_LISTS[group], [_camera_line(v) for v in views])
         if views:  # an empty list (e.g. day-only) has no ground truth to evaluate
-            write_text(out / "ground_truth" / f"poses_{group}.txt",
-                       pose_lines({v.name: (v.R, v.t) for v in views}))
+            write_pose_file(out / "ground_truth" / f"poses_{group}.txt",
+                            {v.name: (v.R, v.t) for v in views})
             gt[group] = f"ground_truth/poses_{group}.txt"
     pairs_file = f"pairs/pairs-query-gt{variant.num_retrieved}.txt"
-    write_text(out / pairs_file, pairs)
+    write_pairs(out / pairs_file, pairs)
     return {"query_pairs": pairs_file, "ground_truth": gt,
             "num_db": n_db, "num_queries": {"day": len(day), "night": len(night)},
             "num_points3D": len(points)}

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from .common import (build_variant, default_root, generated_by, generator_parser,
-                     overlap_scores, photometric, pose_lines, write_image, write_text)
+                     overlap_scores, photometric, write_image, write_lines, write_pose_file)
 from .inloc import ALIGNMENT_DIR, CUTOUT_DIR, QUERY_DIR, parse_cutout_name, query_camera
 from ..utils.cli import print_main, run as run_cli_main
+from ..utils.parsers import write_pairs
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.inloc"  # the manifest's generator id (kept: caches stay valid)
@@ -126,8 +127,8 @@ def generate(out: Path, variant: Variant) -> dict:
     for floor, fl in floors.items():
         scene = fl["scene"]
         for scan, P in fl["scans"].items():
-            write_text(out / ALIGNMENT_DIR / floor / "transformations" / f"DUC_trans_{scan}.txt",
-                       _alignment_lines(P, floor, scan))
+            write_lines(out / ALIGNMENT_DIR / floor / "transformations" / f"DUC_trans_{scan}.txt",
+                        _alignment_lines(P, floor, scan))
         for view in fl["cutouts"]:
             P = fl["scans"][parse_cutout_name(view.name)["scan"]]
             img, depth = scene.render_view(view)
@@ -159,13 +160,13 @@ def generate(out: Path, variant: Variant) -> dict:
             order = [int(j) for j in np.argsort(-scores, kind="stable")]
             picked = [cutouts[j].name for j in order[:variant.num_retrieved - 1]]
             picked.append(other[int(rng.integers(0, len(other)))].name)
-            pairs += [f"{v.name} {r}" for r in picked]
-        write_text(out / "ground_truth" / f"poses_{floor}.txt",
-                   pose_lines({v.name: (v.R, v.t) for v in queries}))
+            pairs += [(v.name, r) for r in picked]
+        write_pose_file(out / "ground_truth" / f"poses_{floor}.txt",
+                        {v.name: (v.R, v.t) for v in queries})
         gt[floor] = f"ground_truth/poses_{floor}.txt"
         groups[floor] = [v.name for v in queries]
     pairs_file = f"pairs/pairs-query-gt{variant.num_retrieved}.txt"
-    write_text(out / pairs_file, pairs)
+    write_pairs(out / pairs_file, pairs)
     return {"pairs": pairs_file, "ground_truth": gt, "groups": groups,
             "num_cutouts": sum(len(f["cutouts"]) for f in floors.values())}
 

@@ -48,7 +48,7 @@ from ..datasets import aachen as aachen_ds, mini_aachen
 from ..utils.parsers import parse_image_list, parse_pairs, write_pairs
 from . import common
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
-                     run_cli)
+                     pipeline_cli)
 from ..utils.cli import run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -251,7 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, resolve_conf, mini_aachen.is_mini, "aachen", argv)
+    return pipeline_cli(build_parser(), main, resolve_conf, mini_aachen.is_mini, "aachen", argv)
 
 
 if __name__ == "__main__":

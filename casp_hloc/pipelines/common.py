@@ -10,12 +10,12 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
 
-from ..conf import fingerprint, merge, parse_overrides, to_json
+from ..conf import merge
 from ..datasets.common import read_manifest
 from ..evaluate import THRESHOLDS, evaluate
-from ..utils import io
+from ..utils import io, records
 from ..utils.poses import read_poses
-from ..utils.cli import parse_args
+from ..utils.cli import run_cli
 
 logger = logging.getLogger("casp_hloc")
 
@@ -102,16 +102,8 @@ def check_single_process(readme: str) -> None:
 def check_run_record(path: Path, record: Mapping, overwrite: bool) -> None:
     """Write the run record (resolved conf + inputs) or, if one exists, refuse to continue a run
     made with another conf unless ``overwrite`` (the finished steps are never mixed)."""
-    path = Path(path)
-    new = json.loads(to_json(record))
-    if path.exists() and not overwrite:
-        old = json.loads(path.read_text())
-        if fingerprint(old) != fingerprint(new):
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
-            raise ValueError(f"{path.parent} holds a run made with another conf or inputs (differs "
-                             f"in {diff}; see {path}). Pass --overwrite to redo it, or use another "
-                             "--outputs folder.")
-    write_json(path, new)
+    records.save_record(path, record, overwrite, subject=Path(path).parent,
+                        action="redo it, or use another --outputs folder")
 
 
 def recall_table(groups: Mapping[str, list[float]], thresholds) -> str:
@@ -192,15 +184,16 @@ def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_co
     parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
 
 
-def run_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
+def pipeline_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
     """Parse ``argv``, fold trailing ``key=value`` overrides into the resolved preset, run
     ``main`` and print the summary."""
-    args = vars(parse_args(parser, argv))
-    overrides = parse_overrides(args.pop("overrides"))
-    if overrides:
-        mini = args["dataset"] is None or is_mini(args["dataset"])
-        _, base = resolve_conf(args["conf"], mini)
-        args["conf"] = merge(base, overrides)
-    results = main(**args)
-    print_summary(results, Path(args["outputs"]), THRESHOLDS[kind])
-    return results
+    def conf_with_overrides(args: dict, overrides: dict) -> None:
+        if overrides:
+            mini = args["dataset"] is None or is_mini(args["dataset"])
+            _, base = resolve_conf(args["conf"], mini)
+            args["conf"] = merge(base, overrides)
+
+    def report(results: Path, args: dict) -> None:
+        print_summary(results, Path(args["outputs"]), THRESHOLDS[kind])
+
+    return run_cli(parser, main, conf_with_overrides, report, argv)

@@ -32,7 +32,7 @@ from ..datasets import inloc as inloc_ds, mini_inloc
 from ..utils.parsers import parse_pairs
 from . import common
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
-                     run_cli)
+                     pipeline_cli)
 from ..utils.cli import run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, resolve_conf, mini_inloc.is_mini, "inloc", argv)
+    return pipeline_cli(build_parser(), main, resolve_conf, mini_inloc.is_mini, "inloc", argv)
 
 
 if __name__ == "__main__":

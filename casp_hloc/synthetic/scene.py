@@ -44,6 +44,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from ..utils.image import write_image
 from ..utils.pixels import colmap_to_hloc, hloc_to_colmap
 
 __all__ = [
@@ -564,11 +565,5 @@ def write_images(scene: Scene, views: list[View], image_dir: Path, supersample: 
     paths = []
     for v in views:
         img, _ = scene.render_view(v, supersample)
-        p = image_dir / v.name
-        p.parent.mkdir(parents=True, exist_ok=True)
-        jpeg = p.suffix.lower() in (".jpg", ".jpeg")
-        params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if jpeg else []
-        if not cv2.imwrite(str(p), img[:, :, ::-1], params):
-            raise OSError(f"Could not write image {p}")
-        paths.append(p)
+        paths.append(write_image(image_dir / v.name, img, jpeg_quality, rgb=True))
     return paths

@@ -26,6 +26,7 @@ from pathlib import Path
 import cv2
 
 from ..utils.cli import parse_args, run as run_cli_main
+from ..utils.image import write_image
 
 logger = logging.getLogger("casp_hloc")
 
@@ -49,13 +50,6 @@ def debian_name(path_in_package: str) -> str:
     """Output file name of a packaged photo: ``deb_`` + its last 4 path parts, '/' and '.' -> '_'."""
     parts = [p for p in path_in_package.split("/") if p][-4:]
     return "deb_" + "_".join(parts).replace(".", "_") + ".jpg"
-
-
-def _write_image(image, dst: Path, quality: int = 92) -> None:
-    tmp = dst.with_name(dst.name + ".tmp.jpg")
-    if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_JPEG_QUALITY, quality]):
-        raise OSError(f"Could not write {tmp}")
-    os.replace(tmp, dst)
 
 
 def downscale(image, max_side: int):
@@ -112,7 +106,7 @@ def main(out: Path, photos_cc: Path | None = None, debian_list: Path | None = No
                     if image is None:
                         raise FileNotFoundError(f"{package}: {inner} is missing from the package or not an image "
                                                 f"(listed in {debian_list})")
-                    _write_image(downscale(image, max_side), out / debian_name(inner))
+                    write_image(out / debian_name(inner), downscale(image, max_side), jpeg_quality=92)
                     n_new += 1
     total = sum(1 for f in out.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
     logger.info("%s: %d photos (%d new)", out, total, n_new)

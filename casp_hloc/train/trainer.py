@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..conf import fingerprint, merge
-from ..utils import io
+from ..utils import io, records
 from . import supervision
 from .data import HomographyPairs, MegaDepthPairs, MixedPairs, SyntheticScenePairs, collate, homography_defaults
 from .losses import casp_loss, loss_defaults
@@ -306,9 +306,9 @@ def resume_state(ckpt_path: Path, conf: dict, model: torch.nn.Module, heads, opt
         old = dict(ckpt["conf"])
     old = {k: v for k, v in old.items() if k != "max_steps"}
     new = {k: v for k, v in conf.items() if k != "max_steps"}
-    if fingerprint(old) != fingerprint(new) and not overwrite:
-        raise ValueError(f"{ckpt_path} was trained with another conf (fingerprint {fingerprint(old)} != "
-                         f"{fingerprint(new)}); pass overwrite=True to continue anyway")
+    if not overwrite:
+        records.refuse_changed(old, new, ckpt_path, action="continue anyway (conf fingerprint "
+                               f"{fingerprint(old)} != {fingerprint(new)})")
     model.load_state_dict(ckpt["model"])
     if heads is not None:
         heads.load_state_dict(ckpt["distill_heads"])

@@ -6,7 +6,8 @@
 * :class:`DeprecatedAliases`: a flag's first option string is its name, the others are old
   spellings still accepted with a deprecation warning.
 * :func:`add_image_dir`: the image-root flag every step spells the same (``--image_dir``).
-* :func:`print_main`: a CLI that runs ``main`` with the parsed flags and prints its output path.
+* :func:`print_main`: a CLI that runs ``main`` with the parsed flags and prints its output path;
+  :func:`run_cli`: one that also resolves ``--conf`` with the trailing overrides and reports.
 * :func:`run`: an error ends the command with one line ``error: <message>`` on stderr and exit
   status 1 (the traceback too with ``--verbose``); SIGTERM ends it like Ctrl-C, so that ``finally``
   blocks run (locks are released, worker processes are stopped).
@@ -21,6 +22,8 @@ import sys
 import traceback
 from pathlib import Path
 from typing import Any, Callable, Sequence
+
+from ..conf import parse_overrides
 
 VERBOSE = "--verbose"
 logger = logging.getLogger("casp_hloc")
@@ -48,6 +51,19 @@ def print_main(build_parser: Callable[[], argparse.ArgumentParser], main: Callab
     """``main(**flags)``; its result (an output path) is printed and returned."""
     out = main(**vars(parse_args(build_parser(), argv)))
     print(out)
+    return out
+
+
+def run_cli(parser: argparse.ArgumentParser, main: Callable[..., Any],
+            resolve_conf: Callable[[dict, dict], None], report: Callable[[Any, dict], None],
+            argv: Sequence[str] | None = None) -> Any:
+    """Parse ``argv``; ``resolve_conf(args, overrides)`` sets ``args["conf"]`` from the flags and
+    the trailing ``key.sub=value`` overrides; run ``main(**args)``, ``report(result, args)`` and
+    return the result."""
+    args = vars(parse_args(parser, argv))
+    resolve_conf(args, parse_overrides(args.pop("overrides")))
+    out = main(**args)
+    report(out, args)
     return out
 
 

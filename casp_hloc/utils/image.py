@@ -1,4 +1,5 @@
-"""Image rules: which files are images, how they are decoded, and the network input size.
+"""Image rules: which files are images, how they are decoded and written, and the network input
+size.
 
 Pixel centres are at integer coordinates (see :mod:`casp_hloc.utils.pixels`).
 """
@@ -9,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import io
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 NETWORK_FACTOR = 32  # each network input side is a multiple of this
@@ -52,6 +54,20 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
 
 
 _JPEG_SOI = b"\xff\xd8\xff"
+
+
+def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95, rgb: bool = False
+                ) -> Path:
+    """Encode ``image`` (BGR, or RGB with ``rgb``; grey also) by the extension of ``path`` (JPEG
+    at ``jpeg_quality``) and write it atomically and durably (:mod:`casp_hloc.utils.io`)."""
+    path = Path(path)
+    jpeg = path.suffix.lower() in (".jpg", ".jpeg")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if jpeg else []
+    pixels = image[:, :, ::-1] if rgb and image.ndim == 3 else image
+    ok, data = cv2.imencode(path.suffix, np.ascontiguousarray(pixels), params)
+    if not ok:
+        raise OSError(f"Could not write image {path} (unsupported extension?)")
+    return io.write_bytes(path, data.tobytes())
 
 
 def jpeg_is_complete(data: bytes) -> bool:

@@ -64,12 +64,13 @@ def camera_center(qvec, tvec) -> np.ndarray:
 
 
 def write_poses(path: str | Path, poses: dict[str, Pose],
-                prepend_camera_name: bool = False) -> Path:
+                prepend_camera_name: bool = False, decimals: int | None = None) -> Path:
     """Write ``{name: (qvec wxyz, tvec)}`` (cam_from_world) as ``name qw qx qy qz tx ty tz``.
 
     Names are written as their basename unless ``prepend_camera_name`` (then
-    ``parent_folder/basename``). Atomic and durable (:func:`casp_hloc.utils.io.write_text`).
-    Returns ``path``."""
+    ``parent_folder/basename``); values in full (``repr``) or with ``decimals`` digits after the
+    point. Atomic and durable (:func:`casp_hloc.utils.io.write_text`). Returns ``path``."""
+    fmt = repr if decimals is None else (lambda v: f"{v:.{decimals}f}")
     path = Path(path)
     lines = []
     seen: dict[str, str] = {}
@@ -87,7 +88,7 @@ def write_poses(path: str | Path, poses: dict[str, Pose],
                              "in the poses file (use prepend_camera_name?)")
         seen[out_name] = name
         q = q / np.linalg.norm(q)
-        lines.append(" ".join([out_name] + [repr(float(v)) for v in (*q, *t)]))
+        lines.append(" ".join([out_name] + [fmt(float(v)) for v in (*q, *t)]))
     return io.write_text(path, "".join(line + "\n" for line in lines))
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import io
+from .image import write_image
 
 
 def _to_bgr(image: np.ndarray) -> np.ndarray:
@@ -58,11 +58,7 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts
 
 def save_image(path: Path, image_bgr: np.ndarray) -> Path:
     """Encode ``image_bgr`` by the extension of ``path`` and write it atomically."""
-    path = Path(path)
-    ok, data = cv2.imencode(path.suffix, image_bgr)
-    if not ok:
-        raise ValueError(f"Could not write image {path} (unsupported extension?)")
-    return io.write_bytes(path, data.tobytes())
+    return write_image(path, image_bgr)
 
 
 def draw_model(model, path: Path, caption: str, size: int = 800) -> Path:

@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import colmap
-from ..conf import merge, parse_overrides, to_json
-from . import io
-from .poses import write_poses
-from .cli import parse_args
+from . import colmap
+from .conf import merge
+from .utils import io, records
+from .utils.cli import run_cli
+from .utils.poses import write_poses
 
 logger = logging.getLogger("casp_hloc")
 
@@ -86,13 +86,11 @@ def previous_run_done(results: Path, conf: dict, inputs: dict, overwrite: bool, 
     """True when ``results`` exists from a run with the same conf and inputs and ``skip_same``
     (nothing to do); raises when it was made with another conf, unless ``overwrite``."""
     summary_path, _ = side_files(results)
-    if overwrite or not (summary_path.exists() and Path(results).exists()):
+    if not Path(results).exists():
         return False
-    old = json.loads(summary_path.read_text())
-    if old.get("conf") != json.loads(to_json(conf)):
-        raise ValueError(f"{results} was made with another conf (see {summary_path}); pass "
-                         "overwrite=True / --overwrite to replace it")
-    if skip_same and old.get("inputs") == inputs:
+    old = records.check_record(summary_path, {"conf": conf}, overwrite, subject=results,
+                               keys=("conf",))
+    if old is not None and skip_same and old.get("inputs") == inputs:
         logger.info("Localization already done in %s (same conf and inputs); skipping.", results)
         return True
     return False
@@ -129,22 +127,24 @@ def write_outputs(results: Path, poses: dict, logs: dict, conf: dict, inputs: di
     write_poses(results, {**poses, **{q: fb["pose"] for q, fb in fallbacks.items()}},
                 prepend_camera_name=prepend_camera_name)
     io.write_bytes(logs_path, pickle.dumps({"conf": conf, **inputs, "loc": logs}))
-    summary = {"conf": json.loads(to_json(conf)), "inputs": inputs, "num_queries": n,
+    summary = {"conf": records.jsonable(conf), "inputs": inputs, "num_queries": n,
                "num_localized": counts["localized"], "status_counts": {s: counts[s] for s in STATUSES},
                "failed": failed, "num_fallback": len(fallbacks),
                "fallback": {q: fb["source"] for q, fb in sorted(fallbacks.items())},
                "fallback_rule": fallback_rule if fallbacks else None,
                "num_without_pose": len(missing), "time_s": time.perf_counter() - t0}
-    io.write_json(summary_path, summary, indent=2)
+    records.write_record(summary_path, summary)
     return results
 
 
-def run_cli(parser, main, confs: dict, argv=None) -> Path:
+def localizer_cli(parser, main, confs: dict, argv=None) -> Path:
     """Parse, merge ``--conf`` with trailing overrides, run ``main`` and print the count."""
-    args = vars(parse_args(parser, argv))
-    conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
-    out = main(conf=conf, **args)
-    s = json.loads(side_files(out)[0].read_text())
-    extra = f", {s['num_fallback']} with a fallback pose" if s.get("num_fallback") else ""
-    print(f"Localized {s['num_localized']} / {s['num_queries']} queries{extra} -> {out}")
-    return out
+    def resolve_conf(args: dict, overrides: dict) -> None:
+        args["conf"] = merge(confs[args["conf"]], overrides)
+
+    def report(out: Path, args: dict) -> None:
+        s = json.loads(side_files(out)[0].read_text())
+        extra = f", {s['num_fallback']} with a fallback pose" if s.get("num_fallback") else ""
+        print(f"Localized {s['num_localized']} / {s['num_queries']} queries{extra} -> {out}")
+
+    return run_cli(parser, main, resolve_conf, report, argv)
