@@ -25,11 +25,9 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))  # the synthetic semi-dense generator lives with the tests
-sys.path.insert(0, str(REPO / "benchmarks"))  # hloc_merge, when run from elsewhere
+HERE = Path(__file__).resolve().parent  # the child processes import this module from here
 
-from casp_hloc.utils.cli import add_image_dir  # noqa: E402
+from casp_hloc.utils.cli import add_image_dir
 
 SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
@@ -43,7 +41,7 @@ def machine() -> str:
 def bench_precision(args):
     from casp_hloc import merge_keypoints as mk
     from hloc_merge import hloc_merge_fn
-    from semidense_synth import make_scene, pair_matches, transfer
+    from casp_hloc.synthetic.semidense import make_scene, pair_matches, transfer
 
     rows = []
     for noise in (0.05, 0.1, 0.2):
@@ -125,13 +123,12 @@ def _merge_child(num_pairs: int, num_matches: int, num_images: int, out_dir: str
 
 def bench_merge(args):
     with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
-        code = ("import sys, json; sys.path.insert(0, %r); sys.path.insert(0, %r); "
-                "from bench_match_pairs import _merge_child; "
+        code = ("import json; from bench_match_pairs import _merge_child; "
                 "print('RESULT', json.dumps(_merge_child(%d, %d, %d, %r)))"
-                % (str(REPO), str(Path(__file__).parent), args.pairs, args.matches,
-                   args.num_images, tmp))
+                % (args.pairs, args.matches, args.num_images, tmp))
         t0 = time.time()
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              cwd=HERE)
         if proc.returncode != 0:
             raise SystemExit(proc.stderr[-3000:])
         res = json.loads(proc.stdout.split("RESULT", 1)[1])
@@ -286,12 +283,11 @@ def _forward_child(images: str, pairs: str, weights: list, threads: int, fast: b
 
 
 def _forward_rate(images: Path, pairs: Path, args, threads: int) -> dict:
-    code = ("import sys, json; sys.path.insert(0, %r); sys.path.insert(0, %r); "
-            "from bench_match_pairs import _forward_child; "
+    code = ("import json; from bench_match_pairs import _forward_child; "
             "print('RESULT', json.dumps(_forward_child(%r, %r, %r, %d, %r, %d, %d)))"
-            % (str(REPO), str(Path(__file__).parent), str(images), str(pairs), _weights_args(args),
-               threads, bool(args.fast), args.batch_size, args.forward_runs))
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+            % (str(images), str(pairs), _weights_args(args), threads, bool(args.fast),
+               args.batch_size, args.forward_runs))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=HERE,
                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
     if proc.returncode != 0:
         raise SystemExit(proc.stderr[-3000:])

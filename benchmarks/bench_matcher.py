@@ -28,6 +28,8 @@ unless --weights is given (a path or shipped name; its model decides lite / full
 from __future__ import annotations
 
 import argparse
+import importlib.machinery
+import importlib.util
 import json
 import resource
 import statistics
@@ -37,7 +39,6 @@ import time
 import types
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
 SIZES = {320: (320, 256), 640: (640, 480), 832: (832, 608), 1152: (1152, 864)}  # 320: smoke
 CPU_VARIANTS = ["exact", "fast", "fast_fp32", "fast_nchw", "fast_compile", "fused", "sdpa",
                 "official"]
@@ -78,19 +79,19 @@ def load_official_class(path: Path):
         stand_in.pyplot = types.ModuleType("matplotlib.pyplot")
         sys.modules.setdefault("matplotlib", stand_in)
         sys.modules.setdefault("matplotlib.pyplot", stand_in.pyplot)
-    sys.path.insert(0, str(path))
-    try:
-        from src.models.nets.casp import CasP as OfficialCasP
-    finally:
-        sys.path.remove(str(path))
-    return OfficialCasP
+    # the tree's top package ``src``, found in that folder only (sys.path is left alone)
+    spec = importlib.machinery.PathFinder.find_spec("src", [str(path)])
+    src = importlib.util.module_from_spec(spec)
+    sys.modules["src"] = src
+    if spec.loader is not None:
+        spec.loader.exec_module(src)
+    return importlib.import_module("src.models.nets.casp").CasP
 
 
 def state_dict_and_name(args):
     """(float32 state_dict, 'casp_lite' | 'casp_full') shared by every model of a run."""
     import torch
 
-    sys.path.insert(0, str(REPO))
     from casp_hloc.models.casp import CasP, casp_config
     from casp_hloc.weights import infer_model_name, load_state_dict, resolve_weights
 
@@ -280,7 +281,6 @@ def main() -> None:
     if args.runs < 1 or args.batch < 1 or args.threads < 1:
         p.error("--runs, --batch and --threads must be >= 1")
     if args._one or args._side:
-        sys.path.insert(0, str(REPO))
         print(json.dumps(run_side_by_side(args) if args._side else run_one(args)))
         return
     variants = args.variants or (["exact", "fast"] + (["fp16"] if args.device == "cuda" else [])

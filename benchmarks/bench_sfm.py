@@ -33,18 +33,16 @@ import argparse
 import json
 import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from casp_hloc import colmap, evaluate, reconstruct
+from casp_hloc.conf import merge
+from casp_hloc.utils import io
+from casp_hloc.utils.image import list_images
+from colmap_sift import sift_reconstruct
 
-from casp_hloc import colmap, evaluate, reconstruct  # noqa: E402
-from casp_hloc.conf import merge  # noqa: E402
-from casp_hloc.utils import io  # noqa: E402
-from casp_hloc.utils.image import list_images  # noqa: E402
-from colmap_sift import sift_reconstruct  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 logger = logging.getLogger("casp_hloc")
 SHARED = ROOT.parent / "shared"

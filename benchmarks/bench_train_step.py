@@ -12,21 +12,19 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from casp_hloc.conf import merge
+from casp_hloc.train import supervision
+from casp_hloc.train.data import HomographyPairs, collate
+from casp_hloc.train.losses import casp_loss
+from casp_hloc.train.trainer import build_distillation, build_model, default_conf, distillation_loss
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from casp_hloc.conf import merge  # noqa: E402
-from casp_hloc.train import supervision  # noqa: E402
-from casp_hloc.train.data import HomographyPairs, collate  # noqa: E402
-from casp_hloc.train.losses import casp_loss  # noqa: E402
-from casp_hloc.train.trainer import build_distillation, build_model, default_conf, distillation_loss  # noqa: E402
 
 VARIANTS = {
     # name: (crop side, batch, autocast bf16, channels_last, compile, distill teacher)

@@ -20,16 +20,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+from casp_hloc.eval import homography, relpose
+from casp_hloc.utils import io
 
-from casp_hloc.eval import homography, relpose  # noqa: E402
-from casp_hloc.utils import io  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 logger = logging.getLogger("casp_hloc")
 SHARED = ROOT.parent / "shared"

@@ -1,8 +1,8 @@
 """Numerical equivalence with the official CasP forward pass (../shared/casp_reference)."""
 from __future__ import annotations
 
+import importlib.util
 import json
-import sys
 
 import numpy as np
 import pytest
@@ -18,11 +18,11 @@ def _manifest(shared_dir, variant):
 
 
 def _reference_weights(shared_dir, variant="lite"):
-    sys.path.insert(0, str(shared_dir / "casp_reference"))
-    try:
-        from make_weights import make_state_dict, state_dict_sha256
-    finally:
-        sys.path.pop(0)
+    spec = importlib.util.spec_from_file_location(
+        "make_weights", shared_dir / "casp_reference" / "make_weights.py")
+    make_weights = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_weights)
+    make_state_dict, state_dict_sha256 = make_weights.make_state_dict, make_weights.state_dict_sha256
     sd = make_state_dict(str(shared_dir / "casp_reference" / f"state_dict_{variant}.json"), 0)
     return sd, state_dict_sha256(sd)
 

@@ -176,8 +176,7 @@ def test_strecha_triangulate_and_localize_with_sift(shared_dir, tmp_path):
     scene = shared_dir / "data" / "multiview_strecha" / "fountain-P11"
     if not scene.exists():
         pytest.skip(f"{scene} not available")
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_sfm import sift_h5
+    from bench_sfm import sift_h5  # benchmarks/ is on pytest's pythonpath
 
     gt = colmap.read_model(scene / "colmap_text")
     by_name = {im.name: im for im in gt.images.values()}

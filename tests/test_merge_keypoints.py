@@ -1,13 +1,8 @@
-import sys
-from pathlib import Path
-
 import numpy as np
+from hloc_merge import hloc_merge_fn  # a benchmark baseline (benchmarks/ is on pytest's pythonpath)
 
 from casp_hloc import merge_keypoints as mk
-from semidense_synth import make_scene, pair_matches, transfer
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from hloc_merge import hloc_merge_fn  # noqa: E402  (a benchmark baseline)
+from casp_hloc.synthetic.semidense import make_scene, pair_matches, transfer
 
 
 def run_merge(raw, pairs, scales, **kwargs):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,8 +10,8 @@ import pytest
 from casp_hloc import colmap, evaluate, match_sift, reconstruct
 from casp_hloc.utils import h5
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from colmap_sift import sift_reconstruct  # noqa: E402  (COLMAP's own pipeline, a benchmark baseline)
+# COLMAP's own pipeline, a benchmark baseline (benchmarks/ is on pytest's pythonpath)
+from colmap_sift import sift_reconstruct
 
 pytestmark = [pytest.mark.slow, pytest.mark.shared]
 
