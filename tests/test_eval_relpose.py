@@ -34,6 +34,18 @@ def test_pose_from_exact_correspondences():
     assert relpose.estimate_pose(kp0[:4], kp1[:4], K, K) is None
 
 
+def test_pose_error_of_a_known_pose():
+    T = np.eye(4)
+    T[:3, 3] = [2.0, 0.0, 0.0]
+    R = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    a = np.radians(150)  # 150 deg off the true direction = 30 deg off its opposite (sign-free)
+    err_r, err_t = relpose.pose_error(T, R, np.array([np.cos(a), np.sin(a), 0.0]))
+    assert err_r == pytest.approx(30.0, abs=1e-9) and err_t == pytest.approx(30.0, abs=1e-9)
+    err_r, err_t = relpose.pose_error(T, R.T @ R, np.array([0.0, 0.0, 5.0]))
+    assert err_r == pytest.approx(0.0, abs=1e-6) and err_t == pytest.approx(90.0, abs=1e-9)
+    assert relpose.angle_error_vec(np.zeros(3), T[:3, 3]) == 180.0
+
+
 def test_relpose_main_and_bad_input(tmp_path):
     d = tmp_path / "data"
     (d / "images").mkdir(parents=True)
@@ -48,7 +60,10 @@ def test_relpose_main_and_bad_input(tmp_path):
     assert res["n_pairs"] == 1 and set(res["methods"]) == {"casp", "sift"}
     rec = res["pairs"][0]
     for m in ("casp", "sift"):
-        assert 0 <= rec[m]["error"] <= 180 and rec[m]["matches"] >= 0
+        r = rec[m]
+        assert r["error"] == max(r["err_R"], r["err_t"]) and r["matches"] >= 0
+        # no pose: both errors are 180; a pose: the translation error is folded to <= 90
+        assert (r["err_R"], r["err_t"]) == (180.0, 180.0) if r["inliers"] == 0 else r["err_t"] <= 90
     assert json.loads((tmp_path / "r.json").read_text())["n_pairs"] == 1
     assert "AUC@5" in relpose.table(res)
     (d / "pairs_with_gt.txt").write_text("a.png b.png 0 0 1 2 3\n")
