@@ -6,6 +6,7 @@ Checkpoints are written atomically and durably (:mod:`casp_hloc.utils.io`); ``ti
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -14,6 +15,7 @@ import signal
 import threading
 import time
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -364,6 +366,164 @@ def update(loss: torch.Tensor, params, opt, scaler, grad_clip: float, logs: dict
         opt.step()
 
 
+def check_conf(conf: dict, max_steps: int | None, lr_on_extend: str) -> dict:
+    """The merged training conf (``max_steps`` overriding it), its positional window checked."""
+    if lr_on_extend not in ("continue", "restart"):
+        raise ValueError(f"lr_on_extend must be 'continue' or 'restart', not {lr_on_extend!r}")
+    conf = merge(default_conf, conf)
+    if max_steps is not None:
+        conf["max_steps"] = int(max_steps)
+    tokens = max(crop_size(conf)) // 8 + int(conf["position_offset"])
+    if int(conf["position_offset"]) < 0 or tokens > 256:
+        raise ValueError(f"position_offset={conf['position_offset']}: must be >= 0 with crop/8 + "
+                         f"offset <= 256 tokens (the positional table), got {tokens}")
+    return conf
+
+
+class TrainRun:
+    """The state of one training run: model (+ distillation teacher and heads), optimizer, step
+    and lr segment, and the files of ``run_dir`` (``last.pt``, ``latest_fp16.pth``,
+    ``conf.json``, ``log.jsonl``)."""
+
+    def __init__(self, conf: dict, run_dir: Path, device: str | None, num_threads: int | None):
+        self.conf, self.run_dir = conf, Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.ckpt_path = self.run_dir / "last.pt"
+        if num_threads:
+            torch.set_num_threads(int(num_threads))
+        self.dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        _set_seeds(conf["seed"])
+        self.model = build_model(conf).to(self.dev)
+        self.teacher, self.heads = build_distillation(conf, self.model, self.dev)
+        self.params = list(self.model.parameters()) + ([] if self.heads is None
+                                                       else list(self.heads.parameters()))
+        self.opt = torch.optim.AdamW(self.params, lr=conf["lr"], weight_decay=conf["weight_decay"])
+        self.step = 0
+        self.segment = None  # lr schedule segment of an extended run (see lr_at)
+        self.amp_dtype = self.scaler = None
+
+    def start(self, resume: bool, overwrite: bool, init_weights, lr_on_extend: str) -> None:
+        """Fine-tuning weights, or the resumed checkpoint (refusing another conf unless
+        ``overwrite``); then ``conf.json`` (atomically and durably)."""
+        ckpt_path, conf = self.ckpt_path, self.conf
+        if init_weights is not None and not (resume and ckpt_path.exists()):
+            load_init_weights(self.model, init_weights, conf)
+        if ckpt_path.exists() and not (resume or overwrite):
+            raise FileExistsError(f"{ckpt_path} exists: pass resume=True (--resume) or overwrite=True (--overwrite)")
+        if resume and not ckpt_path.exists():
+            logger.warning("resume=True but %s does not exist: starting from scratch", ckpt_path)
+        if ckpt_path.exists() and resume:
+            self.step, self.segment = resume_state(ckpt_path, conf, self.model, self.heads, self.opt,
+                                                   overwrite, lr_on_extend)
+        io.write_json(self.run_dir / "conf.json",
+                      {**conf, "init_weights": None if init_weights is None else str(init_weights)},
+                      indent=2, default=str)
+
+    def save(self) -> None:
+        """The resumable checkpoint and the fp16 weights of the current step (each atomic)."""
+        _atomic_save({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                      "step": self.step, "conf": self.conf, "lr_segment": self.segment,
+                      **({} if self.heads is None else {"distill_heads": self.heads.state_dict()}),
+                      "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+                              "python": random.getstate()}}, self.ckpt_path)
+        _atomic_save(weights_file(self.model.state_dict(), weights_metadata(self.conf, self.step)),
+                     self.run_dir / "latest_fp16.pth")
+        logger.info("Saved checkpoint at step %d to %s", self.step, self.ckpt_path)
+
+    def prepare(self) -> None:
+        """AMP for the device, frozen modules, training mode."""
+        self.amp_dtype, self.scaler = amp_setup(self.conf, self.dev)
+        self.model.train()
+        if self.conf["freeze"]:
+            freeze_modules(self.model, self.conf["freeze"])
+            n_train = sum(p.numel() for p in self.model.parameters() if p.requires_grad)
+            logger.info("Frozen modules %s: %d trainable parameters", self.conf["freeze"], n_train)
+
+    def train_step(self, batch: dict, spv: dict) -> tuple[float, dict]:
+        """One optimiser step on a batch; returns ``(lr, loss terms)``."""
+        conf, dev, step = self.conf, self.dev, self.step
+        data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
+                "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
+                "spv_coarse_indices": spv["spv_coarse_indices"].to(dev), **pe_offsets(step, conf)}
+        lr = lr_at(step, conf, self.segment)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        with torch.autocast(dev.type, dtype=self.amp_dtype, enabled=self.amp_dtype is not None):
+            out = self.model(data)
+        loss, logs = casp_loss(out, spv, conf["loss"])
+        if self.teacher is not None:
+            loss = loss + distillation_loss(self.teacher, self.heads, data, out, conf["distill"], logs)
+        update(loss, self.params, self.opt, self.scaler, conf["grad_clip"], logs,
+               f"step {step} ({batch['samples'][0]['name']})")
+        self.step += 1
+        return lr, logs
+
+
+@contextlib.contextmanager
+def sigterm_flag() -> Iterator[dict]:
+    """``{"signal": None}``, set to the signal number on SIGTERM (main thread only), so that the
+    loop finishes its step, saves and exits; the old handler comes back afterwards."""
+    stop = {"signal": None}
+    old_handler = None
+    if threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
+    try:
+        yield stop
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+
+
+def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | None) -> bool:
+    """Train until ``max_steps`` (returns True), SIGTERM or the time budget (False),
+    appending the averaged loss terms to ``log.jsonl`` every ``log_every`` steps (appended and
+    flushed, not made durable: a log line lost in a crash only thins the log) and saving every
+    ``checkpoint_every_s`` / ``checkpoint_every_steps``; Ctrl-C saves before it propagates."""
+    from tqdm import tqdm
+
+    conf = run.conf
+    last_ckpt_time, last_ckpt_step = time.time(), run.step
+    acc: dict[str, list[float]] = {}
+    pbar = tqdm(total=conf["max_steps"], initial=run.step, desc="train", mininterval=5.0)
+    batches = step_batches(dataset, conf, run.step)
+    with open(run.run_dir / "log.jsonl", "a") as log_f, sigterm_flag() as stop:
+        try:
+            while run.step < conf["max_steps"]:
+                if stop["signal"] is not None:
+                    logger.warning("SIGTERM received: stopping at step %d", run.step)
+                    return False
+                if time_budget is not None and time.time() - start_time > time_budget:
+                    logger.info("Time budget of %.0f s reached at step %d", time_budget, run.step)
+                    return False
+                t0 = time.time()
+                lr, logs = run.train_step(*next(batches))
+                step = run.step
+                pbar.update(1)
+                logs["time"] = time.time() - t0
+                for k, v in logs.items():
+                    acc.setdefault(k, []).append(v)
+                if step % conf["log_every"] == 0 or step == conf["max_steps"]:
+                    rec = {"step": step, "lr": lr, "elapsed": round(time.time() - start_time, 1)}
+                    rec.update({k: round(float(np.mean(v)), 5) for k, v in acc.items()})
+                    log_f.write(json.dumps(rec) + "\n")
+                    log_f.flush()
+                    pbar.set_postfix(loss=rec["loss"], l8=rec["l8"], acc8=rec.get("acc8", 0.0))
+                    logger.debug("step %d %s", step, rec)
+                    acc = {}
+                due_t = time.time() - last_ckpt_time > conf["checkpoint_every_s"]
+                due_s = conf["checkpoint_every_steps"] and step - last_ckpt_step >= conf["checkpoint_every_steps"]
+                if due_t or due_s:
+                    run.save()
+                    last_ckpt_time, last_ckpt_step = time.time(), step
+        except KeyboardInterrupt:
+            logger.warning("Interrupted at step %d: saving before exiting", run.step)
+            run.save()
+            raise
+        finally:
+            pbar.close()
+    return True
+
+
 def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None = None,
          time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
          overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
@@ -379,127 +539,18 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     ``"continue"`` decays from the rate it stopped at to the floor at the new ``max_steps``;
     ``"restart"`` re-evaluates the whole warm-up + cosine over the new horizon (the rate jumps up).
     """
-    if lr_on_extend not in ("continue", "restart"):
-        raise ValueError(f"lr_on_extend must be 'continue' or 'restart', not {lr_on_extend!r}")
-    conf = merge(default_conf, conf)
-    if max_steps is not None:
-        conf["max_steps"] = int(max_steps)
-    tokens = max(crop_size(conf)) // 8 + int(conf["position_offset"])
-    if int(conf["position_offset"]) < 0 or tokens > 256:
-        raise ValueError(f"position_offset={conf['position_offset']}: must be >= 0 with crop/8 + "
-                         f"offset <= 256 tokens (the positional table), got {tokens}")
+    conf = check_conf(conf, max_steps, lr_on_extend)
     start_time = time.time()
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / "last.pt"
-    conf_path = run_dir / "conf.json"
-    if num_threads:
-        torch.set_num_threads(int(num_threads))
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-
-    _set_seeds(conf["seed"])
-    model = build_model(conf).to(dev)
-    teacher, heads = build_distillation(conf, model, dev)
-    params = list(model.parameters()) + ([] if heads is None else list(heads.parameters()))
-    opt = torch.optim.AdamW(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
-    step = 0
-    segment = None  # lr schedule segment of an extended run (see lr_at)
-    if init_weights is not None and not (resume and ckpt_path.exists()):
-        load_init_weights(model, init_weights, conf)
-    if ckpt_path.exists() and not (resume or overwrite):
-        raise FileExistsError(f"{ckpt_path} exists: pass resume=True (--resume) or overwrite=True (--overwrite)")
-    if resume and not ckpt_path.exists():
-        logger.warning("resume=True but %s does not exist: starting from scratch", ckpt_path)
-    if ckpt_path.exists() and resume:
-        step, segment = resume_state(ckpt_path, conf, model, heads, opt, overwrite, lr_on_extend)
-    conf_path.write_text(json.dumps({**conf, "init_weights": None if init_weights is None else str(init_weights)},
-                                    indent=2, default=str))
-
+    run = TrainRun(conf, run_dir, device, num_threads)
+    run.start(resume, overwrite, init_weights, lr_on_extend)
     dataset = build_dataset(conf, Path(data_dir), scene_info_dir)
     logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
-                len(dataset), dev, conf["batch_size"], step, conf["max_steps"])
-    amp_dtype, scaler = amp_setup(conf, dev)
-
-    def save() -> None:
-        _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "conf": conf,
-                      "lr_segment": segment,
-                      **({} if heads is None else {"distill_heads": heads.state_dict()}),
-                      "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-                              "python": random.getstate()}}, ckpt_path)
-        _atomic_save(weights_file(model.state_dict(), weights_metadata(conf, step)),
-                     run_dir / "latest_fp16.pth")
-        logger.info("Saved checkpoint at step %d to %s", step, ckpt_path)
-
-    from tqdm import tqdm
-
-    log_f = open(run_dir / "log.jsonl", "a")
-    last_ckpt_time, last_ckpt_step = time.time(), step
-    acc: dict[str, list[float]] = {}
-    stopped_by_budget = False
-    model.train()
-    if conf["freeze"]:
-        freeze_modules(model, conf["freeze"])
-        n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
-        logger.info("Frozen modules %s: %d trainable parameters", conf["freeze"], n_train)
-    stop = {"signal": None}
-    old_handler = None
-    if threading.current_thread() is threading.main_thread():  # SIGTERM: finish the step, save, exit
-        old_handler = signal.signal(signal.SIGTERM, lambda signum, frame: stop.update(signal=signum))
-    pbar = tqdm(total=conf["max_steps"], initial=step, desc="train", mininterval=5.0)
-    batches = step_batches(dataset, conf, step)
-    try:
-        while step < conf["max_steps"]:
-            if stop["signal"] is not None:
-                logger.warning("SIGTERM received: stopping at step %d", step)
-                break
-            if time_budget is not None and time.time() - start_time > time_budget:
-                stopped_by_budget = True
-                logger.info("Time budget of %.0f s reached at step %d", time_budget, step)
-                break
-            t0 = time.time()
-            batch, spv = next(batches)
-            data = {"image0": batch["image0"].to(dev), "image1": batch["image1"].to(dev),
-                    "spv_prior0to1": spv["spv_prior0to1"].to(dev), "spv_prior1to0": spv["spv_prior1to0"].to(dev),
-                    "spv_coarse_indices": spv["spv_coarse_indices"].to(dev), **pe_offsets(step, conf)}
-            lr = lr_at(step, conf, segment)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                out = model(data)
-            loss, logs = casp_loss(out, spv, conf["loss"])
-            if teacher is not None:
-                loss = loss + distillation_loss(teacher, heads, data, out, conf["distill"], logs)
-            update(loss, params, opt, scaler, conf["grad_clip"], logs, f"step {step} ({batch['samples'][0]['name']})")
-            step += 1
-            pbar.update(1)
-            logs["time"] = time.time() - t0
-            for k, v in logs.items():
-                acc.setdefault(k, []).append(v)
-            if step % conf["log_every"] == 0 or step == conf["max_steps"]:
-                rec = {"step": step, "lr": lr, "elapsed": round(time.time() - start_time, 1)}
-                rec.update({k: round(float(np.mean(v)), 5) for k, v in acc.items()})
-                log_f.write(json.dumps(rec) + "\n")
-                log_f.flush()
-                pbar.set_postfix(loss=rec["loss"], l8=rec["l8"], acc8=rec.get("acc8", 0.0))
-                logger.debug("step %d %s", step, rec)
-                acc = {}
-            due_t = time.time() - last_ckpt_time > conf["checkpoint_every_s"]
-            due_s = conf["checkpoint_every_steps"] and step - last_ckpt_step >= conf["checkpoint_every_steps"]
-            if due_t or due_s:
-                save()
-                last_ckpt_time, last_ckpt_step = time.time(), step
-    except KeyboardInterrupt:
-        logger.warning("Interrupted at step %d: saving before exiting", step)
-        save()
-        raise
-    finally:
-        pbar.close()
-        log_f.close()
-        if old_handler is not None:
-            signal.signal(signal.SIGTERM, old_handler)
-    save()
+                len(dataset), run.dev, conf["batch_size"], run.step, conf["max_steps"])
+    run.prepare()
+    finished = train_loop(run, dataset, start_time, time_budget)
+    run.save()
     if export_path is not None:
-        export(ckpt_path, Path(export_path))
-    if not (stopped_by_budget or stop["signal"] is not None):
-        logger.info("Finished %d steps", step)
-    return ckpt_path
+        export(run.ckpt_path, Path(export_path))
+    if finished:
+        logger.info("Finished %d steps", run.step)
+    return run.ckpt_path
