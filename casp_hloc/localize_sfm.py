@@ -163,6 +163,65 @@ def fallback_pose(model: colmap.SfMModel, qname: str, db_ids: list[int], matches
             "num_matches": n}
 
 
+def _with_arguments(conf: dict | None, ransac_thresh, covisibility_clustering, min_num_inliers,
+                    fallback) -> dict:
+    """``confs["default"]`` merged with ``conf``, then the keyword overrides that were given."""
+    conf = merge(confs["default"], conf or {})
+    if ransac_thresh is not None:
+        conf["ransac"]["max_error"] = float(ransac_thresh)
+    if covisibility_clustering is not None:
+        conf["covisibility_clustering"] = bool(covisibility_clustering)
+    if min_num_inliers is not None:
+        conf["min_num_inliers"] = int(min_num_inliers)
+    if fallback is not None:
+        conf["fallback"] = bool(fallback)
+    return conf
+
+
+def _localize_query(model: colmap.SfMModel, qname: str, qcam: dict, db_ids: list[int], ff, fm,
+                    conf: dict, features: Path) -> dict:
+    """The log of one query (its ``status``, the PnP result, per-cluster results with
+    covisibility clustering) from its retrieved model images ``db_ids``."""
+    log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
+                 "covisibility_clustering": conf["covisibility_clustering"]}
+    if not db_ids:
+        status = "no_retrieval"
+    elif not h5.has_keypoints(ff, qname):
+        status = "no_matches"
+        log["error"] = f"query has no keypoints in {features}"
+    else:
+        kpq = h5.read_keypoints(ff, qname)
+        log["keypoints_query"] = kpq
+        if conf["covisibility_clustering"]:
+            best = None
+            log["clusters"] = []
+            for cluster in _clusters(model, db_ids):
+                st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
+                log["clusters"].append({"status": st, **lg})
+                ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
+                if best is None or ninl > best[2]:
+                    best = (st, lg, ninl)
+            status, lg, _ = best
+            log["best_cluster"] = lg["db"]
+            log.update({k: v for k, v in lg.items() if k != "db"})
+        else:
+            status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
+            log.update(lg)
+    log["status"] = status
+    return log
+
+
+def _model_ids(retrieved: list[str], name_to_id: dict, missing_db: set) -> list[int]:
+    """Model image ids of the retrieved names (the others are added to ``missing_db``)."""
+    db_ids = []
+    for n in retrieved:
+        if n in name_to_id:
+            db_ids.append(name_to_id[n])
+        else:
+            missing_db.add(n)
+    return db_ids
+
+
 def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
          matches: Path, results: Path, ransac_thresh: float | None = None,
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
@@ -177,15 +236,7 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     ``covisibility_clustering``, ``min_num_inliers`` and ``fallback`` override the conf when
     given. Queries that fail get a fallback pose line (unless ``fallback`` is off) and are
     listed in the summary/logs."""
-    conf = merge(confs["default"], conf or {})
-    if ransac_thresh is not None:
-        conf["ransac"]["max_error"] = float(ransac_thresh)
-    if covisibility_clustering is not None:
-        conf["covisibility_clustering"] = bool(covisibility_clustering)
-    if min_num_inliers is not None:
-        conf["min_num_inliers"] = int(min_num_inliers)
-    if fallback is not None:
-        conf["fallback"] = bool(fallback)
+    conf = _with_arguments(conf, ransac_thresh, covisibility_clustering, min_num_inliers, fallback)
     results = Path(results)
     inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
@@ -212,47 +263,15 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     missing_db: set = set()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
-            retrieved = ret_dict.get(qname, [])
-            db_ids = []
-            for n in retrieved:
-                if n in name_to_id:
-                    db_ids.append(name_to_id[n])
-                else:
-                    missing_db.add(n)
-            log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
-                         "covisibility_clustering": conf["covisibility_clustering"]}
-            if not db_ids:
-                status = "no_retrieval"
-            elif not h5.has_keypoints(ff, qname):
-                status = "no_matches"
-                log["error"] = f"query has no keypoints in {features}"
-            else:
-                kpq = h5.read_keypoints(ff, qname)
-                log["keypoints_query"] = kpq
-                if conf["covisibility_clustering"]:
-                    best = None
-                    log["clusters"] = []
-                    for cluster in _clusters(model, db_ids):
-                        st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
-                        log["clusters"].append({"status": st, **lg})
-                        ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
-                        if best is None or ninl > best[2]:
-                            best = (st, lg, ninl)
-                    status, lg, _ = best
-                    log["best_cluster"] = lg["db"]
-                    log.update({k: v for k, v in lg.items() if k != "db"})
-                else:
-                    status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
-                    log.update(lg)
-            log["status"] = status
-            if status == "localized":
+            db_ids = _model_ids(ret_dict.get(qname, []), name_to_id, missing_db)
+            log = logs[qname] = _localize_query(model, qname, qcam, db_ids, ff, fm, conf, features)
+            if log["status"] == "localized":
                 poses[qname] = (log["PnP_ret"]["qvec"], log["PnP_ret"]["t"])
             elif conf["fallback"]:
                 fb = fallback_pose(model, qname, db_ids, fm)
                 if fb is not None:
                     fallbacks[qname] = fb
                     log["fallback"] = {k: v for k, v in fb.items() if k != "pose"}
-            logs[qname] = log
     if missing_db:
         logger.warning("%d retrieved image(s) are not in the model, e.g. %s", len(missing_db),
                        sorted(missing_db)[:3])

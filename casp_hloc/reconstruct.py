@@ -36,17 +36,20 @@ Steps (each resumable, every output written atomically):
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import shutil
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 from . import colmap
 from .conf import merge, parse_overrides, to_json
 from .triangulation import import_features_and_matches, move_model
-from .utils import io, records, viz
+from .utils import records, viz
 from .utils.image import list_images
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
@@ -199,20 +202,37 @@ def _failure_hints(db_stats: dict) -> str:
     return "Try: " + "; ".join(hints) + "."
 
 
-# ----------------------------------------------------------------------------- main
-def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
-         camera_mode: str = "auto", camera_model: str = "SIMPLE_RADIAL",
-         camera_params: str | None = None, image_list: Path | None = None,
-         features: Path | None = None, matches: Path | None = None, weights: str | None = None,
-         overwrite: bool = False, verbose: bool = False) -> Path:
-    """Images -> pairs -> CasP matches -> COLMAP model; returns ``outputs / "sfm"``.
+# ----------------------------------------------------------------------------- steps
+@dataclass
+class _Job:
+    """One reconstruction: what it works on and what it records in ``sfm/summary.json``."""
+    conf: dict
+    images: Path
+    outputs: Path
+    names: list[str]
+    inputs: dict
+    overwrite: bool
+    verbose: bool
+    timings: dict = field(default_factory=dict)
 
-    ``conf`` overrides ``confs["casp_sfm"]``. ``camera_params`` (e.g. "f,cx,cy,k", COLMAP
-    convention) fixes the initial intrinsics of ``camera_model``. ``features`` + ``matches``
-    (hloc h5, pixel centres at integers) skip matching. Raises :class:`ReconstructionError`
-    (after writing ``summary.json``) when no model can be built."""
-    conf = merge(confs["casp_sfm"], conf or {})
-    images, outputs = Path(image_dir), Path(outputs)
+    @property
+    def sfm_dir(self) -> Path:
+        return self.outputs / "sfm"
+
+    @property
+    def summary_path(self) -> Path:
+        return self.sfm_dir / "summary.json"
+
+    @contextlib.contextmanager
+    def timed(self, step: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.timings[step] = time.perf_counter() - t0
+
+
+def _image_names(images: Path, image_list: Path | None, camera_mode: str,
+                 features: Path | None, matches: Path | None) -> list[str]:
+    """The images to reconstruct (checked to exist, at least 2) after checking the arguments."""
     if camera_mode not in colmap.CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {colmap.CAMERA_MODES}, got {camera_mode!r}")
     if (features is None) != (matches is None):
@@ -224,59 +244,54 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
             raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
     if len(names) < 2:
         raise ValueError(f"Reconstruction needs at least 2 images, found {len(names)} in {images}")
-    outputs.mkdir(parents=True, exist_ok=True)
-    sfm_dir = outputs / "sfm"
-    summary_path = sfm_dir / "summary.json"
-    inputs = {"images": str(images), "pairs": str(pairs) if pairs else None,
-              "features": str(features) if features else None,
-              "matches": str(matches) if matches else None, "camera_mode": camera_mode,
-              "camera_model": camera_model, "camera_params": camera_params,
-              "weights": weights, "num_images": len(names)}
-    old = records.check_record(summary_path, {"conf": conf, "inputs": inputs}, overwrite,
-                               subject=sfm_dir, keys=("conf", "inputs"))
-    if old is not None and old.get("status") == "ok" and (sfm_dir / "images.bin").exists():
-        logger.info("Reconstruction already done in %s; skipping.", sfm_dir)
-        return sfm_dir
-    logger.info("Reconstruct conf: %s", to_json(conf))
-    colmap.check_version()
-    timings: dict[str, float] = {}
+    return names
 
-    # 1. pairs
-    t0 = time.perf_counter()
+
+def _already_done(job: _Job) -> bool:
+    """True when ``sfm/`` holds a finished reconstruction of this conf and these inputs; raises
+    when it holds one of another conf (unless ``overwrite``)."""
+    old = records.check_record(job.summary_path, {"conf": job.conf, "inputs": job.inputs},
+                               job.overwrite, subject=job.sfm_dir, keys=("conf", "inputs"))
+    return old is not None and old.get("status") == "ok" and (job.sfm_dir / "images.bin").exists()
+
+
+def _pairs(job: _Job, pairs: Path | None, precomputed: bool) -> tuple[list, Path, bool]:
+    """``(pairs, pairs file, skip pairs missing from the matches)``: the given pairs file, or
+    pairs chosen by :func:`pairs_for_images` (written to ``pairs-sfm.txt``)."""
     if pairs is not None:
-        pair_list = parse_pairs(pairs)
-        pairs_path = Path(pairs)
-        skip_missing = False
-    else:
-        pair_list = pairs_for_images(names, **conf["pairs"])
-        pairs_path = write_pairs(outputs / "pairs-sfm.txt", pair_list)
-        skip_missing = features is not None
-        logger.info("%d pairs for %d images (%s).", len(pair_list), len(names),
-                    "exhaustive" if len(names) <= conf["pairs"]["exhaustive_max_images"]
-                    else "sequential window + logarithmic links")
-    timings["pairs"] = time.perf_counter() - t0
+        return parse_pairs(pairs), Path(pairs), False
+    pair_list = pairs_for_images(job.names, **job.conf["pairs"])
+    pairs_path = write_pairs(job.outputs / "pairs-sfm.txt", pair_list)
+    logger.info("%d pairs for %d images (%s).", len(pair_list), len(job.names),
+                "exhaustive" if len(job.names) <= job.conf["pairs"]["exhaustive_max_images"]
+                else "sequential window + logarithmic links")
+    return pair_list, pairs_path, precomputed
 
-    # 2. matching
-    t0 = time.perf_counter()
-    if features is None:
-        from . import match_pairs  # imported lazily: pulls in torch and the model
-        matcher_conf = conf["matcher"]
-        if isinstance(matcher_conf, str):
-            if matcher_conf not in match_pairs.confs:
-                raise ValueError(f"Unknown matcher preset {matcher_conf!r}; "
-                                 f"known: {sorted(match_pairs.confs)}")
-            matcher_conf = match_pairs.confs[matcher_conf]
-        features, matches = match_pairs.main(matcher_conf, pairs_path, images, export_dir=outputs,
-                                             overwrite=overwrite, weights=weights)
-    timings["matching"] = time.perf_counter() - t0
 
-    # 3. database
-    t0 = time.perf_counter()
-    sfm_dir.mkdir(parents=True, exist_ok=True)
-    database = sfm_dir / "database.db"
-    name_to_id = colmap.import_images(database, images, names, camera_mode=camera_mode,
-                                      camera_model=camera_model, camera_params=camera_params,
-                                      verbose=verbose)
+def _match(job: _Job, pairs_path: Path, weights: str | None) -> tuple[Path, Path]:
+    """CasP-match the pairs into ``outputs`` (:mod:`casp_hloc.match_pairs`)."""
+    from . import match_pairs  # imported lazily: pulls in torch and the model
+    matcher_conf = job.conf["matcher"]
+    if isinstance(matcher_conf, str):
+        if matcher_conf not in match_pairs.confs:
+            raise ValueError(f"Unknown matcher preset {matcher_conf!r}; "
+                             f"known: {sorted(match_pairs.confs)}")
+        matcher_conf = match_pairs.confs[matcher_conf]
+    return match_pairs.main(matcher_conf, pairs_path, job.images, export_dir=job.outputs,
+                            overwrite=job.overwrite, weights=weights)
+
+
+def _database(job: _Job, pair_list: list, pairs_path: Path, features: Path, matches: Path,
+              skip_missing: bool) -> tuple[Path, dict, dict]:
+    """``sfm/database.db`` with the images, keypoints and (verified) matches; returns
+    ``(database, import stats, database stats)``."""
+    conf, names, camera_params = job.conf, job.names, job.inputs["camera_params"]
+    job.sfm_dir.mkdir(parents=True, exist_ok=True)
+    database = job.sfm_dir / "database.db"
+    name_to_id = colmap.import_images(database, job.images, names,
+                                      camera_mode=job.inputs["camera_mode"],
+                                      camera_model=job.inputs["camera_model"],
+                                      camera_params=camera_params, verbose=job.verbose)
     skip_ver = conf["skip_geometric_verification"]
     cfg = ("calibrated" if camera_params else "uncalibrated") if skip_ver else None
     import_stats = import_features_and_matches(database, name_to_id, Path(features), Path(matches),
@@ -294,38 +309,37 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
                               max_num_trials=v["max_num_trials"],
                               min_inlier_ratio=v["min_inlier_ratio"],
                               min_num_inliers=v["min_num_inliers"], seed=conf["seed"],
-                              verbose=verbose)
+                              verbose=job.verbose)
     db_stats = colmap.database_stats(database)
-    timings["database"] = time.perf_counter() - t0
+    return database, import_stats, db_stats
+
+
+def _log_database(job: _Job, db_stats: dict) -> None:
+    v = job.conf["verification"]
     logger.info("Database: %d images, %d keypoints; verification kept %d / %d matches (%.1f%%) "
                 "and %d / %d pairs (the others had fewer than %d inliers within %g px).",
                 db_stats["num_images"], db_stats["num_keypoints"], db_stats["num_inlier_matches"],
                 db_stats["num_matches"],
                 100.0 * db_stats["num_inlier_matches"] / max(db_stats["num_matches"], 1),
                 db_stats["num_verified_pairs"], db_stats["num_matched_pairs"],
-                conf["verification"]["min_num_inliers"], conf["verification"]["max_error"])
+                v["min_num_inliers"], v["max_error"])
 
-    # 4. mapping: the first attempt, then relaxed retries while the largest model is small
-    t0 = time.perf_counter()
-    models, attempts = _map(database, sfm_dir / "models", images, conf, len(names), verbose)
-    timings["mapping"] = time.perf_counter() - t0
-    summary = {"status": "ok", "conf": json.loads(to_json(conf)), "inputs": inputs,
-               "features": str(features), "matches": str(matches), "pairs": str(pairs_path),
-               "num_pairs": len(pair_list), "import": import_stats, "database": db_stats,
-               "attempts": attempts, "timings": timings}
-    if not models:
-        reasons = "; ".join(f"attempt {a['attempt']}: {a['reason']}" for a in attempts)
-        summary.update({"status": "failed", "num_models": 0, "reason": (
-            f"COLMAP built no model from {len(names)} images "
-            f"({db_stats['num_verified_pairs']} verified pairs, "
-            f"{db_stats['num_inlier_matches']} inlier matches). {reasons}. "
-            f"{_failure_hints(db_stats)} COLMAP's log: "
-            f"{attempts[-1]['log']}")})
-        io.write_json(summary_path, summary, indent=2, default=str)
-        raise ReconstructionError(summary["reason"] + f" (see {summary_path})")
 
-    # 5. keep the largest, report the others, summary + picture
-    best_dir, best_stats = models[0]
+def _fail(job: _Job, summary: dict, db_stats: dict, attempts: list[dict]) -> None:
+    """Record the failure in the summary and raise :class:`ReconstructionError`."""
+    reasons = "; ".join(f"attempt {a['attempt']}: {a['reason']}" for a in attempts)
+    summary.update({"status": "failed", "num_models": 0, "reason": (
+        f"COLMAP built no model from {len(job.names)} images "
+        f"({db_stats['num_verified_pairs']} verified pairs, "
+        f"{db_stats['num_inlier_matches']} inlier matches). {reasons}. "
+        f"{_failure_hints(db_stats)} COLMAP's log: "
+        f"{attempts[-1]['log']}")})
+    records.write_record(job.summary_path, summary)
+    raise ReconstructionError(summary["reason"] + f" (see {job.summary_path})")
+
+
+def _keep_largest(sfm_dir: Path, best_dir: Path) -> colmap.SfMModel:
+    """Copy the model files of ``best_dir`` into ``sfm_dir`` (replacing an earlier model)."""
     for f in ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"):
         if (sfm_dir / f).exists():
             (sfm_dir / f).unlink()
@@ -337,24 +351,77 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
     for f in tmp.iterdir():
         f.unlink()
     tmp.rmdir()
-    model = colmap.read_model(sfm_dir)
+    return colmap.read_model(sfm_dir)
+
+
+def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
+    """Keep the largest model, report the others, write the summary and the picture."""
+    best_dir, best_stats = models[0]
+    model = _keep_largest(job.sfm_dir, best_dir)
     registered = sorted(im.name for im in model.images.values() if im.registered)
     summary.update({
         **best_stats, "num_models": len(models), "best_model": str(best_dir),
         "other_models": [{"path": str(d), **s} for d, s in models[1:]],
         "registered": registered,
-        "unregistered": sorted(set(names) - set(registered)),
+        "unregistered": sorted(set(job.names) - set(registered)),
     })
     if len(models) > 1:
         logger.warning("%d other model(s) were built and not kept: %s", len(models) - 1,
                        [(s["num_reg_images"], s["num_points3D"]) for _, s in models[1:]])
-    draw_model(model, sfm_dir / "reconstruction.png")
-    io.write_json(summary_path, summary, indent=2, default=str)
+    draw_model(model, job.sfm_dir / "reconstruction.png")
+    records.write_record(job.summary_path, summary)
     logger.info("Reconstruction: %d / %d images registered, %d points, mean track length %.2f, "
-                "mean reprojection error %.3f px -> %s", best_stats["num_reg_images"], len(names),
-                best_stats["num_points3D"], best_stats["mean_track_length"],
-                best_stats["mean_reprojection_error"], sfm_dir)
-    return sfm_dir
+                "mean reprojection error %.3f px -> %s", best_stats["num_reg_images"],
+                len(job.names), best_stats["num_points3D"], best_stats["mean_track_length"],
+                best_stats["mean_reprojection_error"], job.sfm_dir)
+
+
+# ----------------------------------------------------------------------------- main
+def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
+         camera_mode: str = "auto", camera_model: str = "SIMPLE_RADIAL",
+         camera_params: str | None = None, image_list: Path | None = None,
+         features: Path | None = None, matches: Path | None = None, weights: str | None = None,
+         overwrite: bool = False, verbose: bool = False) -> Path:
+    """Images -> pairs -> CasP matches -> COLMAP model; returns ``outputs / "sfm"``.
+
+    ``conf`` overrides ``confs["casp_sfm"]``. ``camera_params`` (e.g. "f,cx,cy,k", COLMAP
+    convention) fixes the initial intrinsics of ``camera_model``. ``features`` + ``matches``
+    (hloc h5, pixel centres at integers) skip matching. Raises :class:`ReconstructionError`
+    (after writing ``summary.json``) when no model can be built."""
+    conf = merge(confs["casp_sfm"], conf or {})
+    images, outputs = Path(image_dir), Path(outputs)
+    names = _image_names(images, image_list, camera_mode, features, matches)
+    outputs.mkdir(parents=True, exist_ok=True)
+    inputs = {"images": str(images), "pairs": str(pairs) if pairs else None,
+              "features": str(features) if features else None,
+              "matches": str(matches) if matches else None, "camera_mode": camera_mode,
+              "camera_model": camera_model, "camera_params": camera_params,
+              "weights": weights, "num_images": len(names)}
+    job = _Job(conf, images, outputs, names, inputs, overwrite, verbose)
+    if _already_done(job):
+        logger.info("Reconstruction already done in %s; skipping.", job.sfm_dir)
+        return job.sfm_dir
+    logger.info("Reconstruct conf: %s", to_json(conf))
+    colmap.check_version()
+    with job.timed("pairs"):
+        pair_list, pairs_path, skip_missing = _pairs(job, pairs, features is not None)
+    with job.timed("matching"):
+        if features is None:
+            features, matches = _match(job, pairs_path, weights)
+    with job.timed("database"):
+        database, import_stats, db_stats = _database(job, pair_list, pairs_path, features,
+                                                     matches, skip_missing)
+    _log_database(job, db_stats)
+    with job.timed("mapping"):  # the first attempt, then relaxed retries while the largest is small
+        models, attempts = _map(database, job.sfm_dir / "models", images, conf, len(names), verbose)
+    summary = {"status": "ok", "conf": records.jsonable(conf), "inputs": inputs,
+               "features": str(features), "matches": str(matches), "pairs": str(pairs_path),
+               "num_pairs": len(pair_list), "import": import_stats, "database": db_stats,
+               "attempts": attempts, "timings": job.timings}
+    if not models:
+        _fail(job, summary, db_stats, attempts)
+    _finish(job, summary, models)
+    return job.sfm_dir
 
 
 def build_parser() -> argparse.ArgumentParser:

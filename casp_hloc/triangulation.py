@@ -153,19 +153,8 @@ def _check_resume(record: Path, conf: dict, inputs: dict, overwrite: bool) -> di
     return None
 
 
-# ----------------------------------------------------------------------------- main
-def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Path,
-         features: Path, matches: Path, conf: dict | None = None,
-         max_epipolar_error: float | None = None, min_match_score: float | None = None,
-         overwrite: bool = False, verbose: bool = False) -> Path:
-    """Triangulate ``features``/``matches`` of ``pairs`` with the fixed poses of
-    ``reference_model``; write the model into ``sfm_dir`` and return ``sfm_dir``. The
-    positional order is hloc's; ``image_dir`` (None allowed) only gives point colours.
-
-    ``conf`` overrides ``confs["default"]`` (strict keys); ``max_epipolar_error`` (px) and
-    ``min_match_score`` override the conf when given. Keypoints are hloc-convention pixels.
-    A finished ``sfm_dir`` with the same conf and inputs is returned as is; one made with
-    another conf raises unless ``overwrite``."""
+def _with_arguments(conf: dict | None, max_epipolar_error, min_match_score) -> dict:
+    """``confs["default"]`` merged with ``conf``, then the keyword overrides that were given."""
     conf = merge(confs["default"], conf or {})
     if max_epipolar_error is not None:
         conf["max_epipolar_error"] = float(max_epipolar_error)
@@ -174,24 +163,13 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     if conf["verification"] not in VERIFICATIONS:
         raise ValueError(f"verification must be one of {VERIFICATIONS}, "
                          f"got {conf['verification']!r}")
-    sfm_dir, reference_model = Path(sfm_dir), Path(reference_model)
-    for p, what in ((reference_model, "reference model"), (pairs, "pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
-    inputs = {"reference_model": str(reference_model), "pairs": str(pairs),
-              "features": str(features), "matches": str(matches)}
-    record = sfm_dir / "triangulation.json"
-    done = _check_resume(record, conf, inputs, overwrite)
-    if done is not None:
-        logger.info("Triangulation already done in %s (same conf); skipping.", sfm_dir)
-        return sfm_dir
-    logger.info("Triangulation conf: %s", to_json(conf))
-    colmap.check_version()
-    sfm_dir.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
+    return conf
 
-    pair_list = parse_pairs(pairs, allow_empty=True)
+
+def _database(sfm_dir: Path, reference_model: Path, pairs: Path, pair_list: list, features: Path,
+              matches: Path, conf: dict) -> tuple[Path, dict]:
+    """``sfm_dir/database.db`` with the reference images, keypoints and matches of the pairs;
+    returns ``(database, import stats)``."""
     database = sfm_dir / "database.db"
     name_to_id = colmap.create_database_from_model(reference_model, database)
     unknown = sorted({n for p in pair_list for n in p if n not in name_to_id})
@@ -204,10 +182,16 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     logger.info("Imported %d keypoints (%d images), %d matches over %d pairs (%d empty).",
                 import_stats["num_keypoints"], import_stats["images_with_keypoints"],
                 import_stats["matches"], import_stats["pairs"], import_stats["empty"])
+    return database, import_stats
+
+
+def _verify(sfm_dir: Path, database: Path, reference_model: Path, pair_list: list, conf: dict,
+            verbose: bool) -> dict:
+    """Geometric verification of the imported matches (``conf["verification"]``); its stats."""
     if conf["verification"] == "known_poses":
-        verify_stats = colmap.verify_with_known_poses(database, reference_model,
-                                                      conf["max_epipolar_error"], pairs=pair_list)
-    elif conf["verification"] == "ransac":
+        return colmap.verify_with_known_poses(database, reference_model,
+                                              conf["max_epipolar_error"], pairs=pair_list)
+    if conf["verification"] == "ransac":
         pairs_file = write_pairs(sfm_dir / "pairs-verification.txt", pair_list)
         r = conf["ransac"]
         verify_stats = colmap.verify_matches(database, pairs_file, max_error=r["max_error"],
@@ -222,10 +206,15 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                     / max(verify_stats["num_matches"], 1),
                     verify_stats["num_verified_pairs"], verify_stats["num_matched_pairs"],
                     r["min_num_inliers"])
-    else:
-        verify_stats = {}
-        logger.info("No verification: every imported match is triangulated.")
+        return verify_stats
+    logger.info("No verification: every imported match is triangulated.")
+    return {}
 
+
+def _triangulate(sfm_dir: Path, reference_model: Path, database: Path, image_dir: Path | None,
+                 conf: dict, verbose: bool) -> dict:
+    """Triangulate with the fixed reference poses into a temporary folder, move the model into
+    ``sfm_dir``; returns its stats."""
     tmp = sfm_dir / ".triangulation.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -234,15 +223,55 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                               num_threads=conf["num_threads"], seed=conf["seed"], verbose=verbose)
     move_model(tmp, sfm_dir)
     shutil.rmtree(tmp, ignore_errors=True)
-    stats = colmap.model_stats(sfm_dir)
-    stats.update({"import": import_stats, "verification": verify_stats,
-                  "time_s": time.perf_counter() - t0})
+    return colmap.model_stats(sfm_dir)
+
+
+def _log_stats(sfm_dir: Path, stats: dict) -> None:
     if stats["num_points3D"] == 0:
         logger.warning("Triangulation produced 0 points (no verified matches?) in %s", sfm_dir)
     logger.info("Triangulated %d points, %d observations, mean track length %.2f, "
                 "mean reprojection error %.3f px.", stats["num_points3D"],
                 stats["num_observations"], stats["mean_track_length"],
                 stats["mean_reprojection_error"])
+
+
+# ----------------------------------------------------------------------------- main
+def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Path,
+         features: Path, matches: Path, conf: dict | None = None,
+         max_epipolar_error: float | None = None, min_match_score: float | None = None,
+         overwrite: bool = False, verbose: bool = False) -> Path:
+    """Triangulate ``features``/``matches`` of ``pairs`` with the fixed poses of
+    ``reference_model``; write the model into ``sfm_dir`` and return ``sfm_dir``. The
+    positional order is hloc's; ``image_dir`` (None allowed) only gives point colours.
+
+    ``conf`` overrides ``confs["default"]`` (strict keys); ``max_epipolar_error`` (px) and
+    ``min_match_score`` override the conf when given. Keypoints are hloc-convention pixels.
+    A finished ``sfm_dir`` with the same conf and inputs is returned as is; one made with
+    another conf raises unless ``overwrite``."""
+    conf = _with_arguments(conf, max_epipolar_error, min_match_score)
+    sfm_dir, reference_model = Path(sfm_dir), Path(reference_model)
+    for p, what in ((reference_model, "reference model"), (pairs, "pairs file"),
+                    (features, "features file"), (matches, "matches file")):
+        if not Path(p).exists():
+            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    inputs = {"reference_model": str(reference_model), "pairs": str(pairs),
+              "features": str(features), "matches": str(matches)}
+    record = sfm_dir / "triangulation.json"
+    if _check_resume(record, conf, inputs, overwrite) is not None:
+        logger.info("Triangulation already done in %s (same conf); skipping.", sfm_dir)
+        return sfm_dir
+    logger.info("Triangulation conf: %s", to_json(conf))
+    colmap.check_version()
+    sfm_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    pair_list = parse_pairs(pairs, allow_empty=True)
+    database, import_stats = _database(sfm_dir, reference_model, pairs, pair_list, features,
+                                       matches, conf)
+    verify_stats = _verify(sfm_dir, database, reference_model, pair_list, conf, verbose)
+    stats = _triangulate(sfm_dir, reference_model, database, image_dir, conf, verbose)
+    stats.update({"import": import_stats, "verification": verify_stats,
+                  "time_s": time.perf_counter() - t0})
+    _log_stats(sfm_dir, stats)
     records.write_record(record, {"conf": records.jsonable(conf), "inputs": inputs, "stats": stats})
     return sfm_dir
 
