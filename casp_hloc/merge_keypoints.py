@@ -288,6 +288,30 @@ def merge(pairs: Sequence[PairRecord],
         statistics: number of keypoints per image and of matches.
     """
     conf = {**default_conf, **(conf or {})}
+    occurrences, order = _occurrences(pairs, images)
+    num_kps: dict[str, int] = {}
+    stats = {"keypoints": num_kps, "matches": 0}
+    with IdsStore([r.num_matches for r in pairs], tmp_dir) as store:
+        for name in tqdm(order, desc="merge keypoints", disable=not progress, mininterval=2):
+            occ = occurrences[name]
+            chunks = [read_side(p, side) for p, side in occ]
+            kpts, kp_scores, ids = _image_keypoints(name, chunks, occ, scales, conf, max_kps,
+                                                    fixed, extend, merge_image_fn)
+            write_features(name, kpts, kp_scores)
+            num_kps[name] = len(kpts)
+            start = 0
+            for (p, side), c in zip(occ, chunks):
+                store.put(p, side, ids[start:start + len(c[1])])
+                start += len(c[1])
+            del chunks, ids
+        stats["matches"] = _write_pair_matches(pairs, store, read_side, num_kps, write_matches,
+                                               progress)
+    return stats
+
+
+def _occurrences(pairs: Sequence[PairRecord], images: Iterable[str] | None
+                 ) -> tuple[dict[str, list[tuple[int, int]]], list[str]]:
+    """``({image: [(pair index, side), ...]}, processing order)``."""
     occurrences: dict[str, list[tuple[int, int]]] = {}
     for p, rec in enumerate(pairs):
         occurrences.setdefault(rec.name0, []).append((p, 0))
@@ -295,56 +319,57 @@ def merge(pairs: Sequence[PairRecord],
     order = sorted(occurrences) if images is None else list(images)
     if set(order) != set(occurrences):
         raise ValueError("`images` must list exactly the images of the pairs")
-    num_kps: dict[str, int] = {}
-    stats = {"keypoints": num_kps, "matches": 0}
-    with IdsStore([r.num_matches for r in pairs], tmp_dir) as store:
-        for name in tqdm(order, desc="merge keypoints", disable=not progress, mininterval=2):
-            occ = occurrences[name]
-            chunks = [read_side(p, side) for p, side in occ]
-            xy = np.concatenate([c[0] for c in chunks]).reshape(-1, 2) if chunks else np.zeros((0, 2))
-            w = np.concatenate([c[1] for c in chunks]) if chunks else np.zeros(0)
-            lattice = np.concatenate([np.full(len(c[1]), side == 0) for c, (_, side)
-                                      in zip(chunks, occ)]) if chunks else np.zeros(0, bool)
-            scale = np.asarray(scales[name], np.float64)
-            radius = float(conf["max_error"]) * float(scale.mean())
-            # queries in reference mode, and refined-only images with raw_refined, stay raw
-            raw = fixed is not None or bool(conf["raw_refined"] and not lattice.any())
-            if fixed is not None and name in fixed:
-                kpts = fixed[name]
-                ids = snap_to_fixed(xy, kpts, radius)
-                kp_scores = None
-            elif extend is not None and name in extend:
-                base, base_scores = extend[name]
-                base = np.asarray(base, np.float32).reshape(-1, 2)
-                ids = snap_to_fixed(xy, base, radius)
-                rest = np.flatnonzero(ids < 0)
-                cap = None if max_kps is None else max(0, max_kps - len(base))
-                new, new_scores, new_ids = _new_keypoints(
-                    xy[rest], w[rest], lattice[rest], scale, conf, cap, raw, merge_image_fn)
-                ids[rest] = np.where(new_ids >= 0, new_ids + len(base), -1)
-                if base_scores is None:
-                    base_scores = np.ones(len(base), np.float32)
-                kpts = np.concatenate([base, new]) if len(new) else base
-                kp_scores = (np.concatenate([np.asarray(base_scores, np.float32), new_scores])
-                             if len(new) else base_scores)
-            else:
-                kpts, kp_scores, ids = _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw,
-                                                      merge_image_fn)
-            write_features(name, kpts, kp_scores)
-            num_kps[name] = len(kpts)
-            start = 0
-            for (p, side), c in zip(occ, chunks):
-                store.put(p, side, ids[start:start + len(c[1])])
-                start += len(c[1])
-            del chunks, xy, w, lattice, ids
-        for p, rec in enumerate(tqdm(pairs, desc="build matches", disable=not progress,
-                                     mininterval=2)):
-            ids0, ids1 = store.get(p, 0), store.get(p, 1)
-            scores = read_side(p, 0)[1] if rec.num_matches else np.zeros(0, np.float32)
-            a, b = rec.name0, rec.name1
-            if rec.swapped:
-                ids0, ids1, a, b = ids1, ids0, b, a
-            matches0, scores0 = build_matches0(ids0, ids1, scores, num_kps[a])
-            stats["matches"] += int((matches0 >= 0).sum())
-            write_matches(a, b, matches0, scores0)
-    return stats
+    return occurrences, order
+
+
+def _image_keypoints(name: str, chunks: list, occ: list[tuple[int, int]], scales: Mapping,
+                     conf: Mapping, max_kps: int | None, fixed: Mapping | None,
+                     extend: Mapping | None, merge_image_fn):
+    """``(keypoints, scores or None, ids of the observations)`` of one image from its raw
+    observations ``chunks`` (one ``(xy, scores)`` per occurrence): snapped to its fixed
+    keypoints, extending its existing ones, or new (merged, or raw)."""
+    xy = np.concatenate([c[0] for c in chunks]).reshape(-1, 2) if chunks else np.zeros((0, 2))
+    w = np.concatenate([c[1] for c in chunks]) if chunks else np.zeros(0)
+    lattice = np.concatenate([np.full(len(c[1]), side == 0) for c, (_, side)
+                              in zip(chunks, occ)]) if chunks else np.zeros(0, bool)
+    scale = np.asarray(scales[name], np.float64)
+    radius = float(conf["max_error"]) * float(scale.mean())
+    # queries in reference mode, and refined-only images with raw_refined, stay raw
+    raw = fixed is not None or bool(conf["raw_refined"] and not lattice.any())
+    if fixed is not None and name in fixed:
+        kpts = fixed[name]
+        return kpts, None, snap_to_fixed(xy, kpts, radius)
+    if extend is not None and name in extend:
+        base, base_scores = extend[name]
+        base = np.asarray(base, np.float32).reshape(-1, 2)
+        ids = snap_to_fixed(xy, base, radius)
+        rest = np.flatnonzero(ids < 0)
+        cap = None if max_kps is None else max(0, max_kps - len(base))
+        new, new_scores, new_ids = _new_keypoints(
+            xy[rest], w[rest], lattice[rest], scale, conf, cap, raw, merge_image_fn)
+        ids[rest] = np.where(new_ids >= 0, new_ids + len(base), -1)
+        if base_scores is None:
+            base_scores = np.ones(len(base), np.float32)
+        kpts = np.concatenate([base, new]) if len(new) else base
+        kp_scores = (np.concatenate([np.asarray(base_scores, np.float32), new_scores])
+                     if len(new) else base_scores)
+        return kpts, kp_scores, ids
+    return _new_keypoints(xy, w, lattice, scale, conf, max_kps, raw, merge_image_fn)
+
+
+def _write_pair_matches(pairs: Sequence[PairRecord], store, read_side, num_kps: Mapping[str, int],
+                        write_matches, progress: bool) -> int:
+    """Build and write the matches of every pair, in order, in the pairs-file orientation;
+    returns the number of matches."""
+    total = 0
+    for p, rec in enumerate(tqdm(pairs, desc="build matches", disable=not progress,
+                                 mininterval=2)):
+        ids0, ids1 = store.get(p, 0), store.get(p, 1)
+        scores = read_side(p, 0)[1] if rec.num_matches else np.zeros(0, np.float32)
+        a, b = rec.name0, rec.name1
+        if rec.swapped:
+            ids0, ids1, a, b = ids1, ids0, b, a
+        matches0, scores0 = build_matches0(ids0, ids1, scores, num_kps[a])
+        total += int((matches0 >= 0).sum())
+        write_matches(a, b, matches0, scores0)
+    return total
