@@ -49,7 +49,7 @@ from tqdm import tqdm
 from . import colmap
 from .conf import merge, to_json
 from .datasets.inloc import alignment_file, query_camera, read_alignment, read_xyzcut, scan_file
-from .utils import h5
+from .utils import h5, io
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
@@ -243,10 +243,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     if fallback is not None:
         conf["fallback"] = bool(fallback)
     dataset_dir, results = Path(dataset_dir), Path(results)
-    for p, what in ((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     inputs = {"dataset_dir": str(dataset_dir), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
     if previous_run_done(results, conf, inputs, overwrite):

@@ -45,7 +45,7 @@ from tqdm import tqdm
 
 from . import colmap
 from .conf import merge, to_json
-from .utils import h5
+from .utils import h5, io
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
 from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
@@ -240,10 +240,8 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     results = Path(results)
     inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
-    for p, what in ((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     previous_run_done(results, conf, inputs, overwrite, skip_same=False)  # localizing again is cheap
     logger.info("Localization conf: %s", to_json(conf))
     t0 = time.perf_counter()

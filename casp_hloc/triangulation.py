@@ -250,10 +250,8 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     another conf raises unless ``overwrite``."""
     conf = _with_arguments(conf, max_epipolar_error, min_match_score)
     sfm_dir, reference_model = Path(sfm_dir), Path(reference_model)
-    for p, what in ((reference_model, "reference model"), (pairs, "pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((reference_model, "reference model"), (pairs, "pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     inputs = {"reference_model": str(reference_model), "pairs": str(pairs),
               "features": str(features), "matches": str(matches)}
     record = sfm_dir / "triangulation.json"

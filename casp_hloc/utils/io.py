@@ -15,7 +15,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 logger = logging.getLogger("casp_hloc")
 
@@ -129,6 +129,14 @@ def atomic_path(final: str | Path, tag: str = "") -> Iterator[Path]:
     with temp_path(final, tag) as tmp:
         yield tmp
         publish(tmp, final)
+
+
+def require_paths(named: Iterable[tuple[str | Path, str]]) -> None:
+    """Raise ``FileNotFoundError("The <what> does not exist: <path>")`` for the first missing
+    ``(path, what)``."""
+    for p, what in named:
+        if not Path(p).exists():
+            raise FileNotFoundError(f"The {what} does not exist: {p}")
 
 
 def free_bytes(directory: str | Path) -> int:

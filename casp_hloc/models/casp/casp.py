@@ -289,16 +289,34 @@ class CasP(nn.Module):
             image0 = image0.contiguous(memory_format=torch.channels_last)
             image1 = image1.contiguous(memory_format=torch.channels_last)
         out: dict[str, Any] = {}
+        x2, x4, x8 = self._encode_into(out, image0, image1)
+        i16 = self._interact_into(out, data, image0, image1, x8)
+        coarse = self._match_coarse_into(out, data, x8, i16)
+        # point geometry in float32 (float64 in a float64 model) even under autocast: bf16 / fp16
+        # would round coordinates >= 256 / 2048 to whole (or coarser) pixels
+        pdt = torch.promote_types(x8[0].dtype, torch.float32)
+        pts0, pts1 = self._coarse_points_into(out, x8, pdt)
+        self._match_fine_into(out, coarse, x2, x4, x8[0], image0.shape[2:])
+        self._points_into(out, data, pts0, pts1, pdt)
+        return out
+
+    def _encode_into(self, out: dict, image0: torch.Tensor, image1: torch.Tensor):
+        """The 1/2, 1/4 and 1/8 CNN features, each a pair (image0, image1)."""
         (x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1) = self.encode(image0, image1)
         out.update(feat_2x0=x2_0, feat_2x1=x2_1, feat_4x0=x4_0, feat_4x1=x4_1,
                    feat_8x0=x8_0, feat_8x1=x8_1)
+        return (x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)
 
+    def _interact_into(self, out: dict, data: dict, image0, image1, x8):
+        """The 1/16 and 1/32 self-attention levels (positional table, RoPE) and the 1/16
+        interaction of the two images; returns the interaction pair."""
+        x8_0, x8_1 = x8
         pe0 = self.positional_encoding(*image0.shape[2:]).to(x8_0.dtype)
         pe1 = self.positional_encoding(*image1.shape[2:]).to(x8_1.dtype)
         high = []
-        for x8, pe, offset in ((x8_0, pe0, data.get("pe_offset0")), (x8_1, pe1, data.get("pe_offset1"))):
-            with self._autocast("high_level_encoder", x8):
-                high.append(self.high_level_encoder(x8 + self._pe_window(pe, x8.shape[1:], offset)))
+        for x8_, pe, offset in ((x8_0, pe0, data.get("pe_offset0")), (x8_1, pe1, data.get("pe_offset1"))):
+            with self._autocast("high_level_encoder", x8_):
+                high.append(self.high_level_encoder(x8_ + self._pe_window(pe, x8_.shape[1:], offset)))
         (s16_0, s32_0), (s16_1, s32_1) = high
         out.update(selfcoc_16x0=s16_0.permute(0, 3, 1, 2), selfcoc_32x0=s32_0.permute(0, 3, 1, 2),
                    selfcoc_16x1=s16_1.permute(0, 3, 1, 2), selfcoc_32x1=s32_1.permute(0, 3, 1, 2))
@@ -307,44 +325,56 @@ class CasP(nn.Module):
         with self._autocast("coarse_module", x8_0):
             i16_0, i16_1 = self.coarse_module(high[0], high[1], rope0, rope1)
         out.update(interaction_16x0=i16_0, interaction_16x1=i16_1)
+        return i16_0, i16_1
 
+    def _match_coarse_into(self, out: dict, data: dict, x8, i16) -> dict:
+        """The 1/8 matches (``coarse_indices``; the ground-truth ones in training when given)."""
         training = self.training
-        with self._autocast("coarse_matching", x8_0):
+        with self._autocast("coarse_matching", x8[0]):
             coarse = self.coarse_matching(
-                x8_0, x8_1, i16_0, i16_1,
+                x8[0], x8[1], i16[0], i16[1],
                 data.get("spv_prior0to1") if training else None,
                 data.get("spv_prior1to0") if training else None)
         out.update(coarse)
-        w8_0, w8_1 = x8_0.shape[3], x8_1.shape[3]
         if training:
             out["feat8_0"] = coarse["rsca_8x0"].flatten(2).transpose(1, 2)
             out["feat8_1"] = coarse["rsca_8x1"].flatten(2).transpose(1, 2)
             if "spv_coarse_indices" in data:
                 out["coarse_indices"] = data["spv_coarse_indices"]
-        indices = out["coarse_indices"]
-        b, i, j = indices
-        out["coarse_cls_indices"] = indices
-        # point geometry in float32 (float64 in a float64 model) even under autocast: bf16 / fp16
-        # would round coordinates >= 256 / 2048 to whole (or coarser) pixels
-        pdt = torch.promote_types(x8_0.dtype, torch.float32)
+        out["coarse_cls_indices"] = out["coarse_indices"]
+        return coarse
+
+    @staticmethod
+    def _coarse_points_into(out: dict, x8, pdt: torch.dtype):
+        """Input-pixel positions of the 1/8 tokens of the matches (``points*_coarse``)."""
+        _, i, j = out["coarse_indices"]
+        w8_0, w8_1 = x8[0].shape[3], x8[1].shape[3]
         pts0 = 8 * torch.stack([i % w8_0, i // w8_0], dim=-1).to(pdt)
         pts1 = 8 * torch.stack([j % w8_1, j // w8_1], dim=-1).to(pdt)
         out.update(points0_coarse=pts0, points1_coarse=pts1)
+        return pts0, pts1
 
-        m = indices.shape[1]
-        if m == 0:
+    def _match_fine_into(self, out: dict, coarse: dict, x2, x4, x8_0, image_hw) -> None:
+        """The pixel-level (classification) and sub-pixel (regression) refinement windows."""
+        indices = out["coarse_indices"]
+        if indices.shape[1] == 0:
             out.update(self._empty_fine(x8_0))
-        else:
-            with self._autocast("fine_preprocess", x8_0):
-                w0, w1 = self.fine_preprocess([x2_0, x4_0, coarse["rsca_8x0"]],
-                                              [x2_1, x4_1, coarse["rsca_8x1"]], indices,
-                                              self.images_per_call(*image0.shape[2:]))
-            out.update(fine_window0=w0, fine_window1=w1)
-            with self._autocast("fine_cls_matching", x8_0):
-                out.update(self.fine_cls_matching(w0, w1))
-            with self._autocast("fine_reg_matching", x8_0):
-                out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
-                                                  out["fine_cls_biases1"]))
+            return
+        with self._autocast("fine_preprocess", x8_0):
+            w0, w1 = self.fine_preprocess([x2[0], x4[0], coarse["rsca_8x0"]],
+                                          [x2[1], x4[1], coarse["rsca_8x1"]], indices,
+                                          self.images_per_call(*image_hw))
+        out.update(fine_window0=w0, fine_window1=w1)
+        with self._autocast("fine_cls_matching", x8_0):
+            out.update(self.fine_cls_matching(w0, w1))
+        with self._autocast("fine_reg_matching", x8_0):
+            out.update(self.fine_reg_matching(w0, w1, out["fine_cls_biases0"],
+                                              out["fine_cls_biases1"]))
+
+    @staticmethod
+    def _points_into(out: dict, data: dict, pts0, pts1, pdt: torch.dtype) -> None:
+        """Pixel and sub-pixel points, and the output points (times ``scale0``/``scale1``)."""
+        b = out["coarse_indices"][0]
         bias0, bias1 = out["fine_cls_biases0"].to(pdt), out["fine_cls_biases1"].to(pdt)
         out["points0_pixel"] = pts0 + bias0
         out["points1_pixel"] = pts1 + bias1
@@ -356,7 +386,6 @@ class CasP(nn.Module):
         if "scale1" in data:
             p1 = p1 * data["scale1"][b]
         out["points0"], out["points1"] = p0, p1
-        return out
 
     @staticmethod
     def _pe_window(pe: torch.Tensor, chw: tuple[int, int, int], offset=None) -> torch.Tensor:
