@@ -5,7 +5,19 @@ import pytest
 from casp_hloc.train import data as train_data
 from casp_hloc.utils import pixels
 from casp_hloc.utils.image import (IMAGE_EXTENSIONS, MIN_NETWORK_SIDE, fits_network, is_image_file,
-                                   list_images, network_size)
+                                   list_images, network_size, read_image, write_image)
+
+
+def test_write_image_rgb_bgr_and_bad_extension(tmp_path):
+    rgb = np.zeros((8, 10, 3), np.uint8)
+    rgb[..., 0] = 200  # red
+    write_image(tmp_path / "sub" / "a.png", rgb, rgb=True)
+    write_image(tmp_path / "b.png", rgb)  # taken as BGR: blue
+    assert (read_image(tmp_path / "sub" / "a.png") == rgb).all()
+    assert (read_image(tmp_path / "b.png") == rgb[..., ::-1]).all()
+    assert not list(tmp_path.glob("**/*tmp*"))
+    with pytest.raises(OSError, match="Could not write image"):
+        write_image(tmp_path / "c.unknown", rgb)
 
 
 def test_list_images_recursive_sorted_case_insensitive(tmp_path):

@@ -64,7 +64,10 @@ def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95, rgb
     jpeg = path.suffix.lower() in (".jpg", ".jpeg")
     params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if jpeg else []
     pixels = image[:, :, ::-1] if rgb and image.ndim == 3 else image
-    ok, data = cv2.imencode(path.suffix, np.ascontiguousarray(pixels), params)
+    try:
+        ok, data = cv2.imencode(path.suffix, np.ascontiguousarray(pixels), params)
+    except cv2.error:  # no encoder for the extension
+        ok = False
     if not ok:
         raise OSError(f"Could not write image {path} (unsupported extension?)")
     return io.write_bytes(path, data.tobytes())
