@@ -252,7 +252,7 @@ def run_side_by_side(args) -> dict:
 
 
 # --------------------------------------------------------------------------- driver
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]))
@@ -277,12 +277,11 @@ def main() -> None:
     p.add_argument("--model", default="lite", help=argparse.SUPPRESS)
     p.add_argument("--size", type=int, default=640, help=argparse.SUPPRESS)
     p.add_argument("--variant", default="exact", help=argparse.SUPPRESS)
-    args = p.parse_args()
-    if args.runs < 1 or args.batch < 1 or args.threads < 1:
-        p.error("--runs, --batch and --threads must be >= 1")
-    if args._one or args._side:
-        print(json.dumps(run_side_by_side(args) if args._side else run_one(args)))
-        return
+    return p
+
+
+def _variants(p: argparse.ArgumentParser, args) -> list[str]:
+    """The variants to time (checked against the device and --official)."""
     variants = args.variants or (["exact", "fast"] + (["fp16"] if args.device == "cuda" else [])
                                  + (["official"] if args.official else []))
     allowed = CUDA_VARIANTS if args.device == "cuda" else CPU_VARIANTS
@@ -293,6 +292,11 @@ def main() -> None:
         p.error("variant 'official' needs --official PATH")
     if args.official and not args.dry_run:
         load_official_class(args.official)  # fail early with one clear line
+    return variants
+
+
+def _jobs(args, variants: list[str]) -> list[tuple[str, list[str]]]:
+    """One child process per (model, size, variant) row, plus the side-by-side runs."""
     common = ["--runs", str(args.runs), "--threads", str(args.threads), "--batch", str(args.batch),
               "--threshold", str(args.threshold), "--device", args.device]
     if args.weights:
@@ -311,10 +315,11 @@ def main() -> None:
             if args.official:
                 jobs.append(("side", [sys.executable, __file__, "--_side", "--model", model,
                                       "--size", str(size), *common]))
-    if args.dry_run:
-        for kind, cmd in jobs:
-            print(kind, " ".join(cmd[1:]))
-        return
+    return jobs
+
+
+def _run_jobs(jobs: list[tuple[str, list[str]]], args) -> None:
+    """Run the children one after the other, print their rows and write --json."""
     rows, sides, failed = [], [], 0
     for kind, cmd in jobs:
         out = subprocess.run(cmd, capture_output=True, text=True)
@@ -336,6 +341,22 @@ def main() -> None:
         io.write_json(args.json, {"rows": rows, "side_by_side": sides}, indent=1)
     if failed:
         raise SystemExit(f"{failed} of {len(jobs)} runs failed")
+
+
+def main() -> None:
+    p = build_parser()
+    args = p.parse_args()
+    if args.runs < 1 or args.batch < 1 or args.threads < 1:
+        p.error("--runs, --batch and --threads must be >= 1")
+    if args._one or args._side:
+        print(json.dumps(run_side_by_side(args) if args._side else run_one(args)))
+        return
+    jobs = _jobs(args, _variants(p, args))
+    if args.dry_run:
+        for kind, cmd in jobs:
+            print(kind, " ".join(cmd[1:]))
+        return
+    _run_jobs(jobs, args)
 
 
 def _has_cuda() -> bool:
