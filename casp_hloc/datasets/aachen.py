@@ -112,9 +112,11 @@ def check_layout(dataset: Path) -> dict:
             "num_points3D": _num_points3D(model)}
 
 
-if __name__ == "__main__":  # the generator's former command, run by name (no import of it)
-    import runpy
+if __name__ == "__main__":  # the generator's former command, its module found by name (a
+    import importlib          # reader never imports a generator: no import circle)
+
+    from ..utils.cli import run as run_cli_main
 
     logger.warning("python -m casp_hloc.datasets.aachen is deprecated; use "
                    "python -m casp_hloc.datasets.mini_aachen")
-    runpy.run_module("casp_hloc.datasets.mini_aachen", run_name="__main__", alter_sys=True)
+    run_cli_main(importlib.import_module("casp_hloc.datasets.mini_aachen").cli)

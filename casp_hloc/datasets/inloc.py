@@ -145,9 +145,11 @@ def check_layout(dataset: Path, pairs: list[tuple[str, str]] | None = None) -> d
     return folders
 
 
-if __name__ == "__main__":  # the generator's former command, run by name (no import of it)
-    import runpy
+if __name__ == "__main__":  # the generator's former command, its module found by name (a
+    import importlib          # reader never imports a generator: no import circle)
+
+    from ..utils.cli import run as run_cli_main
 
     logger.warning("python -m casp_hloc.datasets.inloc is deprecated; use "
                    "python -m casp_hloc.datasets.mini_inloc")
-    runpy.run_module("casp_hloc.datasets.mini_inloc", run_name="__main__", alter_sys=True)
+    run_cli_main(importlib.import_module("casp_hloc.datasets.mini_inloc").cli)
