@@ -49,13 +49,13 @@ from tqdm import tqdm
 from . import colmap
 from .conf import merge, to_json
 from .datasets.inloc import alignment_file, query_camera, read_alignment, read_xyzcut, scan_file
-from .utils import h5
+from .utils import h5, io
 from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
 from .utils.pixels import resized_to_original
-from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
-                                 write_outputs)
+from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
+                              write_outputs)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -243,10 +243,8 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     if fallback is not None:
         conf["fallback"] = bool(fallback)
     dataset_dir, results = Path(dataset_dir), Path(results)
-    for p, what in ((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((dataset_dir, "dataset folder"), (retrieval, "retrieval/pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     inputs = {"dataset_dir": str(dataset_dir), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
     if previous_run_done(results, conf, inputs, overwrite):
@@ -320,7 +318,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, confs, argv)
+    return localizer_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

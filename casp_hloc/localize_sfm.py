@@ -45,11 +45,11 @@ from tqdm import tqdm
 
 from . import colmap
 from .conf import merge, to_json
-from .utils import h5
+from .utils import h5, io
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
-from .utils.localization import (estimate_pose, log_pnp_threshold, previous_run_done, run_cli,
-                                 write_outputs)
+from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
+                              write_outputs)
 from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
@@ -163,6 +163,65 @@ def fallback_pose(model: colmap.SfMModel, qname: str, db_ids: list[int], matches
             "num_matches": n}
 
 
+def _with_arguments(conf: dict | None, ransac_thresh, covisibility_clustering, min_num_inliers,
+                    fallback) -> dict:
+    """``confs["default"]`` merged with ``conf``, then the keyword overrides that were given."""
+    conf = merge(confs["default"], conf or {})
+    if ransac_thresh is not None:
+        conf["ransac"]["max_error"] = float(ransac_thresh)
+    if covisibility_clustering is not None:
+        conf["covisibility_clustering"] = bool(covisibility_clustering)
+    if min_num_inliers is not None:
+        conf["min_num_inliers"] = int(min_num_inliers)
+    if fallback is not None:
+        conf["fallback"] = bool(fallback)
+    return conf
+
+
+def _localize_query(model: colmap.SfMModel, qname: str, qcam: dict, db_ids: list[int], ff, fm,
+                    conf: dict, features: Path) -> dict:
+    """The log of one query (its ``status``, the PnP result, per-cluster results with
+    covisibility clustering) from its retrieved model images ``db_ids``."""
+    log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
+                 "covisibility_clustering": conf["covisibility_clustering"]}
+    if not db_ids:
+        status = "no_retrieval"
+    elif not h5.has_keypoints(ff, qname):
+        status = "no_matches"
+        log["error"] = f"query has no keypoints in {features}"
+    else:
+        kpq = h5.read_keypoints(ff, qname)
+        log["keypoints_query"] = kpq
+        if conf["covisibility_clustering"]:
+            best = None
+            log["clusters"] = []
+            for cluster in _clusters(model, db_ids):
+                st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
+                log["clusters"].append({"status": st, **lg})
+                ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
+                if best is None or ninl > best[2]:
+                    best = (st, lg, ninl)
+            status, lg, _ = best
+            log["best_cluster"] = lg["db"]
+            log.update({k: v for k, v in lg.items() if k != "db"})
+        else:
+            status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
+            log.update(lg)
+    log["status"] = status
+    return log
+
+
+def _model_ids(retrieved: list[str], name_to_id: dict, missing_db: set) -> list[int]:
+    """Model image ids of the retrieved names (the others are added to ``missing_db``)."""
+    db_ids = []
+    for n in retrieved:
+        if n in name_to_id:
+            db_ids.append(name_to_id[n])
+        else:
+            missing_db.add(n)
+    return db_ids
+
+
 def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
          matches: Path, results: Path, ransac_thresh: float | None = None,
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
@@ -177,22 +236,12 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     ``covisibility_clustering``, ``min_num_inliers`` and ``fallback`` override the conf when
     given. Queries that fail get a fallback pose line (unless ``fallback`` is off) and are
     listed in the summary/logs."""
-    conf = merge(confs["default"], conf or {})
-    if ransac_thresh is not None:
-        conf["ransac"]["max_error"] = float(ransac_thresh)
-    if covisibility_clustering is not None:
-        conf["covisibility_clustering"] = bool(covisibility_clustering)
-    if min_num_inliers is not None:
-        conf["min_num_inliers"] = int(min_num_inliers)
-    if fallback is not None:
-        conf["fallback"] = bool(fallback)
+    conf = _with_arguments(conf, ransac_thresh, covisibility_clustering, min_num_inliers, fallback)
     results = Path(results)
     inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
-    for p, what in ((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     previous_run_done(results, conf, inputs, overwrite, skip_same=False)  # localizing again is cheap
     logger.info("Localization conf: %s", to_json(conf))
     t0 = time.perf_counter()
@@ -212,47 +261,15 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     missing_db: set = set()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
-            retrieved = ret_dict.get(qname, [])
-            db_ids = []
-            for n in retrieved:
-                if n in name_to_id:
-                    db_ids.append(name_to_id[n])
-                else:
-                    missing_db.add(n)
-            log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
-                         "covisibility_clustering": conf["covisibility_clustering"]}
-            if not db_ids:
-                status = "no_retrieval"
-            elif not h5.has_keypoints(ff, qname):
-                status = "no_matches"
-                log["error"] = f"query has no keypoints in {features}"
-            else:
-                kpq = h5.read_keypoints(ff, qname)
-                log["keypoints_query"] = kpq
-                if conf["covisibility_clustering"]:
-                    best = None
-                    log["clusters"] = []
-                    for cluster in _clusters(model, db_ids):
-                        st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
-                        log["clusters"].append({"status": st, **lg})
-                        ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
-                        if best is None or ninl > best[2]:
-                            best = (st, lg, ninl)
-                    status, lg, _ = best
-                    log["best_cluster"] = lg["db"]
-                    log.update({k: v for k, v in lg.items() if k != "db"})
-                else:
-                    status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
-                    log.update(lg)
-            log["status"] = status
-            if status == "localized":
+            db_ids = _model_ids(ret_dict.get(qname, []), name_to_id, missing_db)
+            log = logs[qname] = _localize_query(model, qname, qcam, db_ids, ff, fm, conf, features)
+            if log["status"] == "localized":
                 poses[qname] = (log["PnP_ret"]["qvec"], log["PnP_ret"]["t"])
             elif conf["fallback"]:
                 fb = fallback_pose(model, qname, db_ids, fm)
                 if fb is not None:
                     fallbacks[qname] = fb
                     log["fallback"] = {k: v for k, v in fb.items() if k != "pose"}
-            logs[qname] = log
     if missing_db:
         logger.warning("%d retrieved image(s) are not in the model, e.g. %s", len(missing_db),
                        sorted(missing_db)[:3])
@@ -289,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cli(argv=None) -> Path:
-    return run_cli(build_parser(), main, confs, argv)
+    return localizer_cli(build_parser(), main, confs, argv)
 
 
 if __name__ == "__main__":

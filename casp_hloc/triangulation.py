@@ -25,7 +25,7 @@ import numpy as np
 
 from . import colmap
 from .conf import merge, parse_overrides, to_json
-from .utils import h5, io
+from .utils import h5, io, records
 from .utils.parsers import parse_pairs, write_pairs
 from .utils.cli import parse_args, run as run_cli_main
 
@@ -146,15 +146,93 @@ def move_model(src: Path, dst: Path) -> None:
 
 
 def _check_resume(record: Path, conf: dict, inputs: dict, overwrite: bool) -> dict | None:
-    if not record.exists() or overwrite:
-        return None
-    old = json.loads(record.read_text())
-    if old.get("conf") != json.loads(to_json(conf)) or old.get("inputs") != inputs:
-        raise ValueError(f"{record.parent} holds a result made with another conf or other inputs "
-                         f"(see {record}); pass overwrite=True / --overwrite to replace it")
-    if all((record.parent / f).exists() for f in MODEL_FILES[:3]):
+    old = records.check_record(record, {"conf": conf, "inputs": inputs}, overwrite,
+                               subject=record.parent, keys=("conf", "inputs"))
+    if old is not None and all((record.parent / f).exists() for f in MODEL_FILES[:3]):
         return old
     return None
+
+
+def _with_arguments(conf: dict | None, max_epipolar_error, min_match_score) -> dict:
+    """``confs["default"]`` merged with ``conf``, then the keyword overrides that were given."""
+    conf = merge(confs["default"], conf or {})
+    if max_epipolar_error is not None:
+        conf["max_epipolar_error"] = float(max_epipolar_error)
+    if min_match_score is not None:
+        conf["min_match_score"] = float(min_match_score)
+    if conf["verification"] not in VERIFICATIONS:
+        raise ValueError(f"verification must be one of {VERIFICATIONS}, "
+                         f"got {conf['verification']!r}")
+    return conf
+
+
+def _database(sfm_dir: Path, reference_model: Path, pairs: Path, pair_list: list, features: Path,
+              matches: Path, conf: dict) -> tuple[Path, dict]:
+    """``sfm_dir/database.db`` with the reference images, keypoints and matches of the pairs;
+    returns ``(database, import stats)``."""
+    database = sfm_dir / "database.db"
+    name_to_id = colmap.create_database_from_model(reference_model, database)
+    unknown = sorted({n for p in pair_list for n in p if n not in name_to_id})
+    if unknown:
+        raise ValueError(f"{len(unknown)} image(s) of the pairs file {pairs} are not in the "
+                         f"reference model {reference_model}, e.g. {unknown[:3]}")
+    geometry_config = "calibrated" if conf["verification"] == "none" else None
+    import_stats = import_features_and_matches(database, name_to_id, features, matches, pair_list,
+                                               conf["min_match_score"], geometry_config)
+    logger.info("Imported %d keypoints (%d images), %d matches over %d pairs (%d empty).",
+                import_stats["num_keypoints"], import_stats["images_with_keypoints"],
+                import_stats["matches"], import_stats["pairs"], import_stats["empty"])
+    return database, import_stats
+
+
+def _verify(sfm_dir: Path, database: Path, reference_model: Path, pair_list: list, conf: dict,
+            verbose: bool) -> dict:
+    """Geometric verification of the imported matches (``conf["verification"]``); its stats."""
+    if conf["verification"] == "known_poses":
+        return colmap.verify_with_known_poses(database, reference_model,
+                                              conf["max_epipolar_error"], pairs=pair_list)
+    if conf["verification"] == "ransac":
+        pairs_file = write_pairs(sfm_dir / "pairs-verification.txt", pair_list)
+        r = conf["ransac"]
+        verify_stats = colmap.verify_matches(database, pairs_file, max_error=r["max_error"],
+                                             max_num_trials=r["max_num_trials"],
+                                             min_inlier_ratio=r["min_inlier_ratio"],
+                                             min_num_inliers=r["min_num_inliers"],
+                                             seed=conf["seed"], verbose=verbose)
+        logger.info("RANSAC verification (%g px) kept %d / %d matches (%.1f%%) and %d / %d pairs "
+                    "(the others had fewer than %d inliers).", r["max_error"],
+                    verify_stats["num_inlier_matches"], verify_stats["num_matches"],
+                    100.0 * verify_stats["num_inlier_matches"]
+                    / max(verify_stats["num_matches"], 1),
+                    verify_stats["num_verified_pairs"], verify_stats["num_matched_pairs"],
+                    r["min_num_inliers"])
+        return verify_stats
+    logger.info("No verification: every imported match is triangulated.")
+    return {}
+
+
+def _triangulate(sfm_dir: Path, reference_model: Path, database: Path, image_dir: Path | None,
+                 conf: dict, verbose: bool) -> dict:
+    """Triangulate with the fixed reference poses into a temporary folder, move the model into
+    ``sfm_dir``; returns its stats."""
+    tmp = sfm_dir / ".triangulation.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    colmap.triangulate_points(reference_model, database, tmp, image_dir=image_dir,
+                              options=conf["mapper"], refine_intrinsics=conf["refine_intrinsics"],
+                              num_threads=conf["num_threads"], seed=conf["seed"], verbose=verbose)
+    move_model(tmp, sfm_dir)
+    shutil.rmtree(tmp, ignore_errors=True)
+    return colmap.model_stats(sfm_dir)
+
+
+def _log_stats(sfm_dir: Path, stats: dict) -> None:
+    if stats["num_points3D"] == 0:
+        logger.warning("Triangulation produced 0 points (no verified matches?) in %s", sfm_dir)
+    logger.info("Triangulated %d points, %d observations, mean track length %.2f, "
+                "mean reprojection error %.3f px.", stats["num_points3D"],
+                stats["num_observations"], stats["mean_track_length"],
+                stats["mean_reprojection_error"])
 
 
 # ----------------------------------------------------------------------------- main
@@ -170,85 +248,29 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     ``min_match_score`` override the conf when given. Keypoints are hloc-convention pixels.
     A finished ``sfm_dir`` with the same conf and inputs is returned as is; one made with
     another conf raises unless ``overwrite``."""
-    conf = merge(confs["default"], conf or {})
-    if max_epipolar_error is not None:
-        conf["max_epipolar_error"] = float(max_epipolar_error)
-    if min_match_score is not None:
-        conf["min_match_score"] = float(min_match_score)
-    if conf["verification"] not in VERIFICATIONS:
-        raise ValueError(f"verification must be one of {VERIFICATIONS}, "
-                         f"got {conf['verification']!r}")
+    conf = _with_arguments(conf, max_epipolar_error, min_match_score)
     sfm_dir, reference_model = Path(sfm_dir), Path(reference_model)
-    for p, what in ((reference_model, "reference model"), (pairs, "pairs file"),
-                    (features, "features file"), (matches, "matches file")):
-        if not Path(p).exists():
-            raise FileNotFoundError(f"The {what} does not exist: {p}")
+    io.require_paths(((reference_model, "reference model"), (pairs, "pairs file"),
+                     (features, "features file"), (matches, "matches file")))
     inputs = {"reference_model": str(reference_model), "pairs": str(pairs),
               "features": str(features), "matches": str(matches)}
     record = sfm_dir / "triangulation.json"
-    done = _check_resume(record, conf, inputs, overwrite)
-    if done is not None:
+    if _check_resume(record, conf, inputs, overwrite) is not None:
         logger.info("Triangulation already done in %s (same conf); skipping.", sfm_dir)
         return sfm_dir
     logger.info("Triangulation conf: %s", to_json(conf))
     colmap.check_version()
     sfm_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-
     pair_list = parse_pairs(pairs, allow_empty=True)
-    database = sfm_dir / "database.db"
-    name_to_id = colmap.create_database_from_model(reference_model, database)
-    unknown = sorted({n for p in pair_list for n in p if n not in name_to_id})
-    if unknown:
-        raise ValueError(f"{len(unknown)} image(s) of the pairs file {pairs} are not in the "
-                         f"reference model {reference_model}, e.g. {unknown[:3]}")
-    geometry_config = "calibrated" if conf["verification"] == "none" else None
-    import_stats = import_features_and_matches(database, name_to_id, features, matches, pair_list,
-                                               conf["min_match_score"], geometry_config)
-    logger.info("Imported %d keypoints (%d images), %d matches over %d pairs (%d empty).",
-                import_stats["num_keypoints"], import_stats["images_with_keypoints"],
-                import_stats["matches"], import_stats["pairs"], import_stats["empty"])
-    if conf["verification"] == "known_poses":
-        verify_stats = colmap.verify_with_known_poses(database, reference_model,
-                                                      conf["max_epipolar_error"], pairs=pair_list)
-    elif conf["verification"] == "ransac":
-        pairs_file = write_pairs(sfm_dir / "pairs-verification.txt", pair_list)
-        r = conf["ransac"]
-        verify_stats = colmap.verify_matches(database, pairs_file, max_error=r["max_error"],
-                                             max_num_trials=r["max_num_trials"],
-                                             min_inlier_ratio=r["min_inlier_ratio"],
-                                             min_num_inliers=r["min_num_inliers"],
-                                             seed=conf["seed"], verbose=verbose)
-        logger.info("RANSAC verification (%g px) kept %d / %d matches (%.1f%%) and %d / %d pairs "
-                    "(the others had fewer than %d inliers).", r["max_error"],
-                    verify_stats["num_inlier_matches"], verify_stats["num_matches"],
-                    100.0 * verify_stats["num_inlier_matches"]
-                    / max(verify_stats["num_matches"], 1),
-                    verify_stats["num_verified_pairs"], verify_stats["num_matched_pairs"],
-                    r["min_num_inliers"])
-    else:
-        verify_stats = {}
-        logger.info("No verification: every imported match is triangulated.")
-
-    tmp = sfm_dir / ".triangulation.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    colmap.triangulate_points(reference_model, database, tmp, image_dir=image_dir,
-                              options=conf["mapper"], refine_intrinsics=conf["refine_intrinsics"],
-                              num_threads=conf["num_threads"], seed=conf["seed"], verbose=verbose)
-    move_model(tmp, sfm_dir)
-    shutil.rmtree(tmp, ignore_errors=True)
-    stats = colmap.model_stats(sfm_dir)
+    database, import_stats = _database(sfm_dir, reference_model, pairs, pair_list, features,
+                                       matches, conf)
+    verify_stats = _verify(sfm_dir, database, reference_model, pair_list, conf, verbose)
+    stats = _triangulate(sfm_dir, reference_model, database, image_dir, conf, verbose)
     stats.update({"import": import_stats, "verification": verify_stats,
                   "time_s": time.perf_counter() - t0})
-    if stats["num_points3D"] == 0:
-        logger.warning("Triangulation produced 0 points (no verified matches?) in %s", sfm_dir)
-    logger.info("Triangulated %d points, %d observations, mean track length %.2f, "
-                "mean reprojection error %.3f px.", stats["num_points3D"],
-                stats["num_observations"], stats["mean_track_length"],
-                stats["mean_reprojection_error"])
-    out = {"conf": json.loads(to_json(conf)), "inputs": inputs, "stats": stats}
-    io.write_json(record, out, indent=2, default=str)
+    _log_stats(sfm_dir, stats)
+    records.write_record(record, {"conf": records.jsonable(conf), "inputs": inputs, "stats": stats})
     return sfm_dir
 
 

@@ -19,7 +19,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 logger = logging.getLogger("casp_hloc")
 
@@ -163,6 +163,14 @@ def finish_commit(journal: str | Path) -> None:
             replace(tmp, final)
     journal.unlink()
     fsync_dir(journal.parent)
+
+
+def require_paths(named: Iterable[tuple[str | Path, str]]) -> None:
+    """Raise ``FileNotFoundError("The <what> does not exist: <path>")`` for the first missing
+    ``(path, what)``."""
+    for p, what in named:
+        if not Path(p).exists():
+            raise FileNotFoundError(f"The {what} does not exist: {p}")
 
 
 def free_bytes(directory: str | Path) -> int:
