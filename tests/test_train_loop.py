@@ -14,8 +14,8 @@ from casp_hloc.conf import merge
 from casp_hloc.train import supervision
 from casp_hloc.train.data import HomographyPairs, collate
 from casp_hloc.train.losses import casp_loss
-from casp_hloc.train.trainer import (build_model, confs, default_conf, export, main, pe_offsets,
-                                     trained_train_size)
+from casp_hloc.train.trainer import build_model, confs, default_conf, export, main, pe_offsets
+from casp_hloc.train.weights_io import trained_train_size
 from casp_hloc.weights import WEIGHTS, load_checkpoint, sha256sum
 
 from test_train_data import texture

@@ -41,208 +41,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-import cv2
 import numpy as np
 
 from ..utils.image import write_image
-from ..utils.pixels import colmap_to_hloc, hloc_to_colmap
+from ..utils.pixels import hloc_to_colmap
+from .cameras import (View, backproject, intrinsics, look_at, orbit_views, project,  # noqa: F401
+                      random_views)
+from .textures import make_texture, photo_texture, sample_texture  # noqa: F401
 
 __all__ = [
     "Quad", "Scene", "View", "Tracks", "make_scene", "intrinsics", "look_at",
     "orbit_views", "random_views", "project", "backproject", "write_images",
 ]
-
-
-# ----------------------------------------------------------------------------- cameras
-def intrinsics(width: int, height: int, fov_deg: float = 60.0) -> np.ndarray:
-    """(3, 3) pinhole K with horizontal field of view ``fov_deg``; principal point at the
-    image centre in the COLMAP convention (W/2, H/2)."""
-    f = 0.5 * width / np.tan(np.deg2rad(fov_deg) / 2)
-    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=np.float64)
-
-
-def look_at(center, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    """cam_from_world (R (3,3), t (3,)) of a camera at ``center`` looking at ``target``."""
-    center = np.asarray(center, np.float64)
-    forward = np.asarray(target, np.float64) - center
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, np.asarray(up, np.float64))
-    if np.linalg.norm(right) < 1e-8:
-        raise ValueError("look_at: viewing direction is parallel to 'up'")
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    R = np.stack([right, down, forward], axis=0)  # rows = camera axes in world coordinates
-    return R, -R @ center
-
-
-@dataclass
-class View:
-    """A pinhole view: K in the COLMAP convention, pose cam_from_world (x_cam = R x_world + t)."""
-    name: str
-    K: np.ndarray
-    width: int
-    height: int
-    R: np.ndarray
-    t: np.ndarray
-
-    @property
-    def center(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-    @property
-    def camera(self) -> dict:
-        K = self.K
-        return {"model": "PINHOLE", "width": int(self.width), "height": int(self.height),
-                "params": np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float64)}
-
-    @property
-    def qvec(self) -> np.ndarray:
-        from ..utils.poses import rotmat_to_qvec
-        return rotmat_to_qvec(self.R)
-
-
-def orbit_views(n: int, radius: float = 6.0, height: float = 1.8, arc_deg: float = 90.0,
-                target=(0.0, 0.0, 0.8), width: int = 320, height_px: int = 240,
-                fov_deg: float = 60.0, jitter: float = 0.0, seed: int = 0,
-                prefix: str = "view", ext: str = ".png") -> list[View]:
-    """``n`` views on a horizontal arc of ``arc_deg`` degrees (centred on the -y axis) at
-    ``radius`` from the origin and ``height`` above ground, all looking at ``target``.
-    ``jitter`` (metres) perturbs centres and targets (seeded) for less regular layouts."""
-    rng = np.random.default_rng(seed)
-    K = intrinsics(width, height_px, fov_deg)
-    angles = np.deg2rad(np.linspace(-arc_deg / 2, arc_deg / 2, n)) if n > 1 else np.zeros(1)
-    views = []
-    for i, a in enumerate(angles):
-        c = np.array([radius * np.sin(a), -radius * np.cos(a), height])
-        tg = np.asarray(target, np.float64).copy()
-        if jitter > 0:
-            c += rng.normal(0, jitter, 3)
-            tg += rng.normal(0, jitter, 3)
-        R, t = look_at(c, tg)
-        views.append(View(f"{prefix}{i:03d}{ext}", K.copy(), width, height_px, R, t))
-    return views
-
-
-def random_views(n: int, seed: int = 0, width: int = 320, height_px: int = 240,
-                 radius=(4.0, 6.5), height=(0.8, 3.0), fov_deg=(45.0, 75.0),
-                 max_roll_deg: float = 15.0, arc_deg: float = 150.0, target_spread: float = 1.0,
-                 prefix: str = "rand", ext: str = ".png") -> list[View]:
-    """``n`` random views (seeded) for training-style pair sampling: centres at a random
-    ``radius`` / ``height`` within an arc of ``arc_deg`` around -y, looking at random targets
-    near the scene centre, random field of view and in-plane roll up to ``max_roll_deg``."""
-    rng = np.random.default_rng(seed)
-    views = []
-    for i in range(n):
-        a = np.deg2rad(rng.uniform(-arc_deg / 2, arc_deg / 2))
-        r = rng.uniform(*radius)
-        c = np.array([r * np.sin(a), -r * np.cos(a), rng.uniform(*height)])
-        target = np.array([0.0, 0.0, 0.8]) + rng.normal(0, target_spread, 3) * [1, 1, 0.4]
-        R, t = look_at(c, target)
-        roll = np.deg2rad(rng.uniform(-max_roll_deg, max_roll_deg))
-        Rz = np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0],
-                       [0, 0, 1]])
-        K = intrinsics(width, height_px, rng.uniform(*fov_deg))
-        views.append(View(f"{prefix}{i:03d}{ext}", K, width, height_px, Rz @ R, Rz @ t))
-    return views
-
-
-def project(X: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
-    """World points (N,3) -> (xy (N,2) hloc-convention pixels, z (N,) camera depth)."""
-    Xc = np.asarray(X, np.float64) @ R.T + t
-    z = Xc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = (Xc @ K.T)[:, :2] / z[:, None]
-    return colmap_to_hloc(uv), z
-
-
-def backproject(xy: np.ndarray, z: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
-    """hloc-convention pixels (N,2) with camera z-depth (N,) -> world points (N,3)."""
-    uv = hloc_to_colmap(xy)
-    rays = np.linalg.solve(K, np.concatenate([uv, np.ones((len(uv), 1))], 1).T).T
-    Xc = rays * np.asarray(z, np.float64)[:, None]
-    return (Xc - t) @ R  # R^T (Xc - t)
-
-
-# ----------------------------------------------------------------------------- textures
-def _noise(rng, h, w, channels=3, octaves=(2, 4, 8, 16, 32, 64, 128), decay=0.75):
-    """Multi-scale value noise (pink-ish), float32 in roughly [-1, 1]."""
-    out = np.zeros((h, w, channels), np.float32)
-    total = 0.0
-    for i, cells in enumerate(octaves):
-        gh = max(2, int(round(cells * h / max(h, w))))
-        gw = max(2, int(round(cells * w / max(h, w))))
-        grid = rng.uniform(-1, 1, (gh, gw, channels)).astype(np.float32)
-        up = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
-        if up.ndim == 2:
-            up = up[:, :, None]
-        amp = decay ** i
-        out += amp * up
-        total += amp
-    return out / total
-
-
-def make_texture(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
-    """A photo-like procedural texture: (height, width, 3) uint8 RGB."""
-    h, w = int(height), int(width)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    # colour gradient between two random colours along a random direction
-    c0, c1 = rng.uniform(40, 215, 3), rng.uniform(40, 215, 3)
-    ang = rng.uniform(0, 2 * np.pi)
-    s = (np.cos(ang) * xx / w + np.sin(ang) * yy / h)
-    s = (s - s.min()) / max(1e-6, s.max() - s.min())
-    tex = (c0[None, None] * (1 - s[..., None]) + c1[None, None] * s[..., None]).astype(np.float32)
-    # multi-scale coloured + luminance noise
-    tex += 45 * _noise(rng, h, w, 3)
-    tex += 35 * _noise(rng, h, w, 1, octaves=(16, 48, 128, 256), decay=0.9)
-    # optional structured layer: bricks / windows / stripes
-    kind = rng.integers(0, 3)
-    if kind == 0:  # bricks with mortar joints
-        bh = int(rng.integers(12, 28))
-        bw = int(bh * rng.uniform(1.8, 3.0))
-        mask = np.zeros((h, w), np.uint8)
-        for r in range(0, h, bh):
-            off = (r // bh) % 2 * bw // 2
-            cv2.line(mask, (0, r), (w - 1, r), 255, 2)
-            for cx in range(-off, w, bw):
-                cv2.line(mask, (cx, r), (cx, min(h - 1, r + bh)), 255, 2)
-        tex[mask > 0] = rng.uniform(120, 220) + 10 * rng.standard_normal((int((mask > 0).sum()), 1))
-    elif kind == 1:  # windows / panels
-        for _ in range(int(rng.integers(4, 12))):
-            x0, y0 = int(rng.integers(0, w - 20)), int(rng.integers(0, h - 20))
-            x1 = min(w - 1, x0 + int(rng.integers(15, max(16, w // 4))))
-            y1 = min(h - 1, y0 + int(rng.integers(15, max(16, h // 4))))
-            col = tuple(float(v) for v in rng.uniform(0, 255, 3))
-            cv2.rectangle(tex, (x0, y0), (x1, y1), col, -1)
-            cv2.rectangle(tex, (x0, y0), (x1, y1), (20.0, 20.0, 20.0), int(rng.integers(1, 4)))
-    # blobs
-    for _ in range(int(rng.integers(15, 40))):
-        center = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-        axes = (int(rng.integers(3, max(4, w // 10))), int(rng.integers(3, max(4, h // 10))))
-        col = tuple(float(v) for v in rng.uniform(0, 255, 3))
-        cv2.ellipse(tex, center, axes, float(rng.uniform(0, 180)), 0, 360, col, -1, cv2.LINE_AA)
-    # lines and strokes
-    for _ in range(int(rng.integers(10, 30))):
-        p0 = (int(rng.integers(0, w)), int(rng.integers(0, h)))
-        p1 = (int(p0[0] + rng.normal(0, w / 4)), int(p0[1] + rng.normal(0, h / 4)))
-        col = tuple(float(v) for v in rng.uniform(0, 255, 3))
-        cv2.line(tex, p0, p1, col, int(rng.integers(1, 4)), cv2.LINE_AA)
-    # fine grain so that every texel region has some gradient
-    tex += 12 * rng.standard_normal((h, w, 1)).astype(np.float32)
-    tex = cv2.GaussianBlur(tex, (0, 0), 0.7)
-    return np.clip(tex, 0, 255).astype(np.uint8)
-
-
-def _sample(tex: np.ndarray, x: np.ndarray, y: np.ndarray, cols: int = 1024) -> np.ndarray:
-    """Bilinear samples (N,3) float32 of ``tex`` at texel coordinates (centres at integers);
-    the maps are laid out as (ceil(N/cols), cols) because cv2.remap caps map sizes."""
-    n = len(x)
-    rows = max(1, -(-n // cols))
-    mx = np.zeros(rows * cols, np.float32)
-    my = np.zeros(rows * cols, np.float32)
-    mx[:n], my[:n] = x, y
-    out = cv2.remap(tex, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REFLECT)
-    return out.reshape(-1, 3)[:n].astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -370,7 +180,7 @@ class Scene:
             idx = np.nonzero(quad == q)[0]
             tex = self.quads[q].texture
             th, tw = tex.shape[:2]
-            samples = _sample(tex, uv[idx, 0] * tw - 0.5, uv[idx, 1] * th - 0.5)
+            samples = sample_texture(tex, uv[idx, 0] * tw - 0.5, uv[idx, 1] * th - 0.5)
             colour[idx] = samples * self._shade[q]
         return colour
 
@@ -480,25 +290,6 @@ class Scene:
 
 
 # ----------------------------------------------------------------------------- scene builder
-def photo_texture(rng: np.random.Generator, photos: Sequence[np.ndarray], width: int, height: int) -> np.ndarray:
-    """A (height, width, 3) uint8 texture cut from a random photo: a random crop of the texture's
-    aspect ratio (at least a quarter of the photo's short side), area-resized, random flip."""
-    photo = photos[int(rng.integers(len(photos)))]
-    if photo.ndim == 2:
-        photo = np.repeat(photo[:, :, None], 3, axis=2)
-    ph, pw = photo.shape[:2]
-    aspect = width / height
-    ch = rng.uniform(0.25, 1.0) * min(ph, pw / aspect)
-    cw = ch * aspect
-    x0, y0 = rng.uniform(0, pw - cw), rng.uniform(0, ph - ch)
-    crop = photo[int(y0): int(y0 + ch), int(x0): int(x0 + cw)]
-    interp = cv2.INTER_AREA if crop.shape[1] > width else cv2.INTER_LINEAR
-    tex = cv2.resize(np.ascontiguousarray(crop), (width, height), interpolation=interp)
-    if rng.random() < 0.5:
-        tex = tex[:, ::-1]
-    return np.ascontiguousarray(tex.astype(np.uint8))
-
-
 def _quad(rng, origin, eu, ev, density, name, max_tex=1024, photos=None):
     eu, ev = np.asarray(eu, np.float64), np.asarray(ev, np.float64)
     tw = int(np.clip(np.linalg.norm(eu) * density, 32, max_tex))

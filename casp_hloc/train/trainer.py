@@ -26,6 +26,7 @@ from . import supervision
 from .data import HomographyPairs, MegaDepthPairs, MixedPairs, SyntheticScenePairs, collate, homography_defaults
 from .losses import casp_loss, loss_defaults
 from .teachers import distill_defaults
+from .weights_io import crop_size, export, load_init_weights, save_atomic, weights_file, weights_metadata
 
 logger = logging.getLogger("casp_hloc")
 
@@ -102,20 +103,6 @@ def build_model(conf: dict):
     return CasP(cfg)
 
 
-def crop_size(conf: dict) -> tuple[int, int]:
-    """(W, H) of the training pairs the conf's dataset produces."""
-    if conf["dataset"] == "homography":
-        return tuple(conf["homography"]["size"])
-    return tuple(conf[conf["dataset"]]["size"])
-
-
-def trained_train_size(conf: dict) -> int:
-    """The positional ``train_size`` that matches how ``conf`` trains: the longest side, in
-    pixels, whose 1/8 positions the training pairs reach (crop long side + 8 * position_offset).
-    Inference must build the model with it (:mod:`casp_hloc.weights`)."""
-    return int(max(crop_size(conf)) + 8 * int(conf["position_offset"]))
-
-
 def pe_offsets(step: int, conf: dict) -> dict:
     """``{"pe_offset0": (row, col), "pe_offset1": ...}`` of training step ``step`` (a pure function
     of the seed and the step, so resumed runs draw the same); empty when position_offset is 0."""
@@ -124,12 +111,6 @@ def pe_offsets(step: int, conf: dict) -> dict:
         return {}
     o = np.random.default_rng([conf["seed"], step, 8]).integers(0, top + 1, size=(2, 2))
     return {"pe_offset0": tuple(int(v) for v in o[0]), "pe_offset1": tuple(int(v) for v in o[1])}
-
-
-def weights_metadata(conf: dict, step: int) -> dict:
-    """What inference must know about weights trained with ``conf`` (stored in exported files)."""
-    return {"model": conf["model"], "train_size": trained_train_size(conf), "step": int(step),
-            "crop_size": list(crop_size(conf)), "position_offset": int(conf["position_offset"])}
 
 
 def batchnorm_eval(module: torch.nn.Module) -> None:
@@ -246,55 +227,6 @@ def _set_seeds(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-
-
-def _atomic_save(obj, path: Path) -> None:
-    with io.atomic_path(path) as tmp:  # fsync-ed, then renamed onto path
-        torch.save(obj, tmp)
-
-
-def weights_file(state_dict: dict, meta: dict) -> dict:
-    """The exported weights format: ``{"state_dict": fp16 tensors, "casp_hloc": meta}``
-    (:func:`casp_hloc.weights.load_checkpoint` reads both; the official loaders unwrap
-    ``state_dict``)."""
-    sd = {k: (v.half() if v.is_floating_point() else v).cpu().clone() for k, v in state_dict.items()}
-    return {"state_dict": sd, "casp_hloc": dict(meta)}
-
-
-def export(checkpoint: Path, output: Path) -> Path:
-    """Write the fp16 model state_dict of a training checkpoint (``last.pt``) to ``output``, with
-    the inference settings training fixed (``train_size``), and beside it ``<output>.entry.json``:
-    the :data:`casp_hloc.weights.WEIGHTS` entry that ships the file with those settings."""
-    from ..weights import sha256sum
-
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    if "model" not in ckpt:
-        raise ValueError(f"{checkpoint} is not a casp_hloc training checkpoint (no 'model' entry)")
-    conf = merge(default_conf, ckpt["conf"])
-    meta = weights_metadata(conf, ckpt["step"])
-    output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_save(weights_file(ckpt["model"], meta), output)
-    entry = {"file": output.name, "sha256": sha256sum(output), "model": meta["model"],
-             "train_size": meta["train_size"]}
-    io.write_text(output.with_name(output.name + ".entry.json"), json.dumps(entry, indent=2) + "\n")
-    logger.info("Exported step %d (%s, train_size %d) to %s (%.1f MB)", ckpt["step"], conf["model"],
-                meta["train_size"], output, output.stat().st_size / 2**20)
-    return output
-
-
-def load_init_weights(model: torch.nn.Module, init_weights: str | Path, conf: dict) -> None:
-    """Load a weights file or weights-table name into ``model`` (fine-tuning start)."""
-    from ..weights import infer_model_name, load_state_dict, resolve_weights
-
-    path, _ = resolve_weights(str(init_weights))
-    sd = load_state_dict(path)
-    held = infer_model_name(sd)
-    if held != conf["model"] and not conf["model_overrides"]:
-        raise ValueError(f"init_weights {path} hold a {held} model, the conf trains "
-                         f"{conf['model']}")
-    model.load_state_dict(sd)
-    logger.info("Initialised the model from %s", path)
 
 
 def resume_state(ckpt_path: Path, conf: dict, model: torch.nn.Module, heads, opt, overwrite: bool,
@@ -421,12 +353,12 @@ class TrainRun:
 
     def save(self) -> None:
         """The resumable checkpoint and the fp16 weights of the current step (each atomic)."""
-        _atomic_save({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+        save_atomic({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                       "step": self.step, "conf": self.conf, "lr_segment": self.segment,
                       **({} if self.heads is None else {"distill_heads": self.heads.state_dict()}),
                       "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                               "python": random.getstate()}}, self.ckpt_path)
-        _atomic_save(weights_file(self.model.state_dict(), weights_metadata(self.conf, self.step)),
+        save_atomic(weights_file(self.model.state_dict(), weights_metadata(self.conf, self.step)),
                      self.run_dir / "latest_fp16.pth")
         logger.info("Saved checkpoint at step %d to %s", self.step, self.ckpt_path)
 
