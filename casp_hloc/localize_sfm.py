@@ -222,6 +222,25 @@ def _model_ids(retrieved: list[str], name_to_id: dict, missing_db: set) -> list[
     return db_ids
 
 
+def check_model_fits(model: colmap.SfMModel, db_ids: set[int], features_file, features: Path,
+                     reference_sfm: Path) -> None:
+    """Refuse a model whose database images have another number of keypoints than in the
+    features file: the matches index that file, so their indices would point at other 2D points
+    (or beyond the model's)."""
+    for i in sorted(db_ids):
+        im = model.images[i]
+        n = h5.num_keypoints(features_file, im.name)
+        if n is not None and n != len(im.point3D_ids):
+            raise ValueError(
+                f"{reference_sfm} does not fit {features}: image {im.name} has {n} keypoints in "
+                f"the features file but {len(im.point3D_ids)} in the model, so the features file "
+                "changed after the model was made (match_pairs with extend_keypoints, or an "
+                "overwrite that recomputed this image's keypoints). Triangulate the model again "
+                "from this features file, or match the queries into the features file the model "
+                "was made from without extend_keypoints (the default keeps mapping keypoints "
+                "fixed).")
+
+
 def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
          matches: Path, results: Path, ransac_thresh: float | None = None,
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
@@ -260,6 +279,9 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     poses, logs, fallbacks = {}, {}, {}
     missing_db: set = set()
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
+        check_model_fits(model, {name_to_id[n] for q, _ in query_list
+                                 for n in ret_dict.get(q, []) if n in name_to_id},
+                         ff, features, reference_sfm)
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
             db_ids = _model_ids(ret_dict.get(qname, []), name_to_id, missing_db)
             log = logs[qname] = _localize_query(model, qname, qcam, db_ids, ff, fm, conf, features)

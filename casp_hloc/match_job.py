@@ -3,10 +3,17 @@ planned from.
 
 Existing outputs are extended, never silently mixed: a matches file whose pairs index another (or
 a missing) features file, or outputs made with another conf, are refused before any work.
+
+Which images keep their keypoints (hloc's meaning of adding pairs to outputs): every image already
+in the output features file stays fixed, so each matches file made with it (a model triangulated
+from it) stays valid; with ``extend_keypoints`` such images gain appended keypoints instead. With
+``overwrite`` the call's pairs are recomputed, and so are the keypoints of the images that no
+other stored pair uses (:func:`renewed_images`); everything else is kept.
 """
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -16,7 +23,9 @@ from .utils.distributed import Dist
 
 logger = logging.getLogger("casp_hloc")
 
-RUNTIME_KEYS = ("batch_size", "num_workers", "num_threads", "keep_raw")  # not in the fingerprint
+# not in the fingerprint: how a run is executed, or how it adds to existing outputs
+RUNTIME_KEYS = ("batch_size", "num_workers", "num_threads", "keep_raw", "extend_keypoints")
+REGISTRY_KEY = "matches_files"  # features provenance: the matches files that index the file
 
 Pair = tuple[str, str]
 
@@ -31,12 +40,15 @@ class MatchJob:
     pairs: tuple[Pair, ...]
     fed: tuple[Pair, ...]
     sizes: Mapping[str, tuple[int, int]]  # (width, height) of every image of the pairs
-    fixed: Mapping[str, tuple]   # features_ref images: (keypoints, scores, size), never changed
-    grown: Mapping[str, tuple]   # images of the output features file: kept, extended
+    fixed: Mapping[str, tuple]   # (keypoints, scores, size) never changed: features_ref images
+                                 # and, unless extend_keypoints, those of the output features file
+    grown: Mapping[str, tuple]   # extend_keypoints: output features file images, kept + extended
+    queries_raw: bool            # images without keypoints keep raw points (features_ref given)
     image_dir: Path
     features: Path               # the outputs
     matches: Path
     existing: Path | None        # the features file this run extends (None: written anew)
+    registry: tuple[str, ...] | None  # the matches files indexing the features file afterwards
     raw_dir: Path                # the raw store (resume state), next to the matches file
     journal: Path                # the commit journal of the final replace
     conf: Mapping[str, Any]      # the full match_pairs conf
@@ -118,3 +130,45 @@ def check_outputs_agree(features: Path, matches: Path, pairs: Sequence[Pair],
     if lacking:
         raise ValueError(f"{matches} holds pairs of {len(lacking)} image(s) that have no keypoints "
                          f"in {features} (e.g. {', '.join(lacking[:5])}): {hint}")
+
+
+def renewed_images(features: Path, matches: Path, pairs: Sequence[Pair]) -> set[str]:
+    """With overwrite: the images of ``pairs`` already in ``features`` whose keypoints may be
+    recomputed, i.e. that no stored pair outside ``pairs`` uses, in ``matches`` or in any other
+    matches file the features file records as indexing it. Nothing is renewed when that record
+    is missing (a file written by hloc or an older casp_hloc): keypoints other files may index
+    are never changed silently."""
+    if not features.exists():
+        return set()
+    registry = (h5.read_provenance(features) or {}).get(REGISTRY_KEY)
+    if registry is None:
+        return set()
+    in_call = {n for p in pairs for n in p}
+    call_keys = {frozenset(p) for p in pairs}
+    with h5.open_h5(features) as ff:
+        candidates = {n for n in in_call if h5.has_keypoints(ff, n)}
+    this = matches.resolve()
+    others = {(features.parent / r).resolve() for r in registry} - {this}
+    used: set[str] = set()
+    for path in [this, *sorted(others)]:
+        if not path.exists():
+            continue  # a matches file removed since: its pairs are gone
+        stored = h5.list_pairs(path)
+        if stored is None:
+            return set()
+        used.update(n for p in stored if path != this or frozenset(p) not in call_keys
+                    for n in p)
+    return candidates - used
+
+
+def registry_after(job_existing: Path | None, features: Path, matches: Path) -> tuple[str, ...] | None:
+    """The matches files (relative to the features file's folder) that index ``features`` once
+    this run writes ``matches``; None when an extended file does not record them."""
+    if job_existing is not None:
+        prev = (h5.read_provenance(job_existing) or {}).get(REGISTRY_KEY)
+        if prev is None:
+            return None
+    else:
+        prev = []
+    rel = os.path.relpath(matches.absolute(), features.absolute().parent)
+    return tuple(sorted(set(prev) | {rel}))

@@ -20,7 +20,8 @@ files that replace the outputs (:func:`casp_hloc.utils.io.commit`) only when com
 
 One run owns an output set (features + matches file) from its first read of existing outputs to
 its final rename: ``<output>.lock`` files (``flock``) refuse a second run at once. Existing
-outputs are extended: images with keypoints keep them and gain appended ones (see ``main``).
+outputs are extended: images with keypoints keep them (or, with ``extend_keypoints``, gain
+appended ones); see ``main`` and :mod:`casp_hloc.match_job`.
 
 Refined view: CasP refines only its second input. Pairs are fed in the pairs file's order, except
 that an image with fixed keypoints (``features_ref`` or already in the output features file) is
@@ -41,7 +42,8 @@ import torch
 from . import match_raw, match_write
 from . import merge_keypoints as mk
 from .conf import fingerprint, merge, parse_overrides
-from .match_job import MatchJob, check_provenance, fed_order, pairs_to_match, ref_paths
+from .match_job import (MatchJob, check_provenance, fed_order, pairs_to_match, ref_paths,
+                        registry_after, renewed_images)
 from .match_raw import make_batches as _make_batches  # noqa: F401 (benchmarks import it here)
 from .matchers import CasPMatcher
 from .utils import cpu, h5, io
@@ -70,6 +72,11 @@ default_conf: dict[str, Any] = {
     "num_threads": None,          # torch threads of the matching process (None = torch's
                                   # default, i.e. OMP_NUM_THREADS or the core count)
     "keep_raw": False,            # keep <matches>.raw/ after a successful merge (re-merge cheaply)
+    # adding pairs to existing outputs: False (hloc's meaning) keeps the keypoints of every image
+    # already in the features file, so models triangulated from it stay valid; True appends new
+    # keypoints to them where new matches do not snap to an existing one (denser tracks between
+    # mapping images, but a model made before no longer fits: triangulate again)
+    "extend_keypoints": False,
 }
 
 
@@ -113,15 +120,21 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         image_dir: image root.
         export_dir: where default-named outputs go (needed unless both paths are given).
         matches, features: explicit output paths. Existing outputs made with the same conf are
-            extended: pairs already in the matches file are skipped; images that already have
-            keypoints in the features file keep them (positions, order, indices) and gain new
-            keypoints, appended, where the new matches do not snap to an existing one, so every
-            matches file made with that features file stays valid. A matches file that indexes
-            another (or a missing) features file is refused.
+            extended as in hloc: pairs already in the matches file are skipped; images that
+            already have keypoints in the features file keep them unchanged (their new matches
+            snap to them), so every matches file and model made with that features file stays
+            valid; new images get keypoints of their own. ``conf["extend_keypoints"]`` instead
+            appends keypoints to existing images where new matches do not snap to one (indices
+            of existing keypoints stay valid, but a model triangulated before does not know the
+            new ones). A matches file that indexes another (or a missing) features file is
+            refused.
         features_ref: feature file(s) whose keypoints are kept fixed (localization against a
             mapping; copied bit-identically); other images are queries, kept raw.
         max_kps: keypoint cap per image in mapping mode; None = the conf's, 0 = no cap.
-        overwrite: replace outputs (and raw results) made with another conf or weights.
+        overwrite: recompute the call's pairs (raw results too, and accept outputs made with
+            another conf or weights), and the keypoints of the images no other stored pair uses
+            (in this matches file or another one the features file records); every other image
+            and pair is kept. When nothing else is kept the outputs are written anew.
         weights: CasP weights (None = shipped default, a path, a name, or "random" for tests).
     Keypoints are original-image pixels with pixel centres at integers (hloc convention).
     One run at a time owns an output set: a second run on the same features or matches file is
@@ -137,7 +150,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
     pair_list = parse_pairs(pairs)
     check_pair_keys(pair_list, pairs)
-    raw_dir = matches.parent / (matches.name + ".raw")
+    raw_dir = _raw_dir(matches)
     journal = raw_dir / "commit.json"
 
     dist = Dist()
@@ -157,17 +170,8 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             check_provenance(features, conf_fp, overwrite)
             check_provenance(matches, conf_fp, overwrite)
             if todo:
-                existing = features if features.exists() and not overwrite else None
-                # Fixed keypoints: the references' (never change); grown: the output file's
-                # (keep theirs, gain new ones where new matches do not snap to them).
-                fixed = h5.find_features(ref_paths(features_ref), set(names))
-                grown = h5.find_features([existing], set(names) - set(fixed)) if existing else {}
-                run(MatchJob(
-                    pairs=tuple(todo), fed=tuple(fed_order(todo, set(fixed) | set(grown))),
-                    sizes=sizes, fixed=fixed, grown=grown, image_dir=image_dir,
-                    features=features, matches=matches, existing=existing, raw_dir=raw_dir,
-                    journal=journal, conf=conf, max_kps=max_kps, fingerprint=conf_fp,
-                    overwrite=overwrite, dist=dist), matcher)
+                run(_plan(conf, todo, sizes, image_dir, features, matches, features_ref,
+                          max_kps, conf_fp, overwrite, dist), matcher)
             else:
                 logger.info("Nothing to match: all pairs are in %s", matches)
                 if dist.rank == 0 and raw_dir.exists() and not conf["keep_raw"]:
@@ -180,6 +184,39 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             return features, matches
     finally:
         dist.close()
+
+
+def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, matches: Path,
+          features_ref, max_kps: int | None, conf_fp: str, overwrite: bool, dist: Dist) -> MatchJob:
+    """The job of matching ``todo``: which images keep their keypoints (fixed), which grow
+    (``extend_keypoints``), which get new ones, and whether the outputs are extended."""
+    names = {n for p in todo for n in p}
+    renewed = renewed_images(features, matches, todo) if overwrite else set()
+    existing = features if features.exists() else None
+    if existing is not None and overwrite:
+        kept = set(h5.list_h5_names(features)) - renewed
+        if not kept:
+            existing = None  # every image is recomputed: the outputs are written anew
+        else:
+            logger.info("overwrite: recomputing %d pairs and the keypoints of %d images; %d "
+                        "images of %s (and every other pair) are kept", len(todo), len(renewed),
+                        len(kept), features)
+    fixed = h5.find_features(ref_paths(features_ref), names)
+    own = h5.find_features([existing], names - set(fixed) - renewed) if existing else {}
+    grown = own if conf["extend_keypoints"] else {}
+    if not conf["extend_keypoints"]:
+        fixed = {**fixed, **own}
+    return MatchJob(
+        pairs=tuple(todo), fed=tuple(fed_order(todo, set(fixed) | set(grown))), sizes=sizes,
+        fixed=fixed, grown=grown, queries_raw=bool(ref_paths(features_ref)),
+        image_dir=image_dir, features=features, matches=matches, existing=existing,
+        registry=registry_after(existing, features, matches), raw_dir=_raw_dir(matches),
+        journal=_raw_dir(matches) / "commit.json", conf=conf, max_kps=max_kps,
+        fingerprint=conf_fp, overwrite=overwrite, dist=dist)
+
+
+def _raw_dir(matches: Path) -> Path:
+    return matches.parent / (matches.name + ".raw")
 
 
 def run(job: MatchJob, matcher: CasPMatcher) -> None:
@@ -238,7 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max_kps", type=int, default=None,
                         help="keypoints per image (mapping mode); default: the preset's, 0 = no cap")
     parser.add_argument("--overwrite", action="store_true",
-                        help="replace outputs made with another conf/weights")
+                        help="recompute the pairs of this call (and keypoints no other pair "
+                             "uses); keeps every other image and pair")
+    parser.add_argument("--extend_keypoints", action="store_true",
+                        help="let images already in the features file gain keypoints (a model "
+                             "triangulated before then needs triangulating again)")
     parser.add_argument("overrides", nargs="*", help="conf overrides key.sub=value")
     return parser
 
@@ -246,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
 def cli(argv=None) -> tuple[Path, Path]:
     args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
+    if args.pop("extend_keypoints"):
+        conf["extend_keypoints"] = True
     refs = args.pop("features_ref")
     return main(conf, features_ref=refs[0] if refs and len(refs) == 1 else refs, **args)
 

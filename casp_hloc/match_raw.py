@@ -22,7 +22,7 @@ from .matchers.casp import Preprocessor
 from .utils.distributed import Dist
 from .utils.image import read_image
 from .utils.raw_matches import RawStore
-from .utils.workers import loader
+from .utils.workers import iterate
 
 logger = logging.getLogger("casp_hloc")
 
@@ -81,9 +81,9 @@ def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: 
                                 f"{image_dir}:\n  {shown}")
     mine = list(names)[dist.rank::dist.world]
     found = {}
-    for name, value in tqdm(loader(_SizeDataset(mine, image_dir), num_workers, _PRELOAD),
-                            total=len(mine), desc="check images", disable=dist.rank != 0,
-                            mininterval=2):
+    for name, value in tqdm(iterate(_SizeDataset(mine, image_dir), num_workers, _PRELOAD),
+                            total=len(mine), desc="check images", unit="image",
+                            disable=dist.rank != 0, mininterval=2):
         found[name] = value
     merged: dict = {}
     for part in dist.gather(found):
@@ -144,17 +144,19 @@ def match_batches(job: MatchJob, matcher: CasPMatcher, store: RawStore,
     start = time.time()
     count = 0
     store.open_writer(dist.rank)
+    bar = tqdm(total=sum(len(b) for b in batches), desc="match pairs", unit="pair",
+               disable=dist.rank != 0, mininterval=2)
     try:
-        bar = tqdm(loader(dataset, int(job.conf["num_workers"]), _PRELOAD), total=len(batches),
-                   desc="match pairs", disable=dist.rank != 0, mininterval=2)
-        for items in bar:
+        for items in iterate(dataset, int(job.conf["num_workers"]), _PRELOAD):
             results = matcher.match_prepared([it[1:] for it in items])
             for (p, _, s0, _, s1), res in zip(items, results):
                 a, b = job.fed[p]
                 store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"], s0, s1)
             store.commit()  # the batch is durable: a kill now loses nothing of it
             count += len(items)
+            bar.update(len(items))
     finally:
+        bar.close()
         store.close()
     elapsed = time.time() - start
     logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s)", dist.rank, count, elapsed,

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import __version__
 from . import merge_keypoints as mk
-from .match_job import MatchJob
+from .match_job import REGISTRY_KEY, MatchJob
 from .utils import h5, io
 from .utils.raw_matches import RawReader, RawStore
 
@@ -105,7 +105,7 @@ class _Outputs:
         self.tmp_f = job.features.with_name(job.features.name + ".tmp")
         self.tmp_m = job.matches.with_name(job.matches.name + ".tmp")
         self.copies = [final for final in (job.features, job.matches)
-                       if final.exists() and not job.overwrite]
+                       if final.exists() and (job.existing is not None or not job.overwrite)]
         self.refs = [index[k] for k in job.fed]
         self.current = self.tmp_f
         self.reader = self.ff = self.fm = None
@@ -125,7 +125,8 @@ class _Outputs:
                     h5.pad_pairs_of(self.fm, {n: num_kps[n] for n in job.grown
                                               if num_kps.get(n, 0) > len(job.grown[n][0])})
                 self.current = self.tmp_f
-                h5.write_provenance(self.ff, provenance)
+                h5.write_provenance(self.ff, provenance if job.registry is None else
+                                    {**provenance, REGISTRY_KEY: list(job.registry)})
                 h5.write_provenance(self.fm, provenance)
             io.fsync_file(self.tmp_f)
             io.fsync_file(self.tmp_m)
@@ -160,7 +161,7 @@ class _Outputs:
                         conf=job.conf["merge"], max_kps=job.max_kps,
                         fixed={n: v[0] for n, v in fixed.items()} if fixed else None,
                         extend={n: v[:2] for n, v in grown.items()} if grown else None,
-                        tmp_dir=job.raw_dir)
+                        tmp_dir=job.raw_dir, queries_raw=job.queries_raw)
 
     # ------------------------------------------------------------------ mk.merge callbacks
     def read_side(self, p: int, side: int):

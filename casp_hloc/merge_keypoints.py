@@ -26,7 +26,8 @@ continuous sub-pixel positions. The merge exploits this:
   images keep every raw observation as its own keypoint (only bit-identical duplicates merge).
   ``match_pairs`` feeds the fixed image as CasP's first (lattice) input, so database observations sit
   on the database lattice, where the mapping keypoints were merged, and the query side gets the
-  refined sub-pixel points.
+  refined sub-pixel points. With ``queries_raw=False`` (adding pairs to existing outputs, whose
+  images are fixed) the images without fixed keypoints are made as in mapping mode instead.
 * Extending existing outputs (``extend``): an image that already has keypoints keeps them as they
   are (positions, order, indices); its new observations snap to them within ``max_error`` and the
   rest become new keypoints, made as above, appended after the existing ones. Matches that index
@@ -258,7 +259,7 @@ def merge(pairs: Sequence[PairRecord],
           fixed: Mapping[str, np.ndarray] | None = None,
           extend: Mapping[str, tuple[np.ndarray, np.ndarray | None]] | None = None,
           images: Iterable[str] | None = None, tmp_dir: Path | None = None,
-          progress: bool = True,
+          progress: bool = True, queries_raw: bool = True,
           merge_image_fn: Callable[[np.ndarray, np.ndarray, int | None],
                                    tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
     """Streaming merge of all pairs (see the module docstring).
@@ -272,8 +273,9 @@ def merge(pairs: Sequence[PairRecord],
             float32, scores (K,) float32)``; fixed images get their fixed array back unchanged.
         write_matches: called once per pair, in order, with ``(name0, name1, matches0, scores0)``
             in the pairs-file orientation.
-        fixed: image name -> fixed keypoints (reference mode); other images are queries kept raw.
-            ``None`` = mapping mode (every image merged).
+        fixed: image name -> fixed keypoints (reference mode); other images are queries kept raw
+            (``queries_raw``) or made as in mapping mode (``queries_raw=False``: new images added
+            to outputs whose images stay fixed). ``None`` = mapping mode (every image merged).
         extend: image name -> (keypoints (K, 2), scores (K,) or None) of images that already have
             keypoints which may grow (extending existing outputs): observations snap to the nearest
             existing keypoint within ``max_error``; the others make new keypoints (as the image
@@ -292,11 +294,12 @@ def merge(pairs: Sequence[PairRecord],
     num_kps: dict[str, int] = {}
     stats = {"keypoints": num_kps, "matches": 0}
     with IdsStore([r.num_matches for r in pairs], tmp_dir) as store:
-        for name in tqdm(order, desc="merge keypoints", disable=not progress, mininterval=2):
+        for name in tqdm(order, desc="merge keypoints", unit="image", disable=not progress,
+                         mininterval=2):
             occ = occurrences[name]
             chunks = [read_side(p, side) for p, side in occ]
             kpts, kp_scores, ids = _image_keypoints(name, chunks, occ, scales, conf, max_kps,
-                                                    fixed, extend, merge_image_fn)
+                                                    fixed, extend, merge_image_fn, queries_raw)
             write_features(name, kpts, kp_scores)
             num_kps[name] = len(kpts)
             start = 0
@@ -324,7 +327,7 @@ def _occurrences(pairs: Sequence[PairRecord], images: Iterable[str] | None
 
 def _image_keypoints(name: str, chunks: list, occ: list[tuple[int, int]], scales: Mapping,
                      conf: Mapping, max_kps: int | None, fixed: Mapping | None,
-                     extend: Mapping | None, merge_image_fn):
+                     extend: Mapping | None, merge_image_fn, queries_raw: bool = True):
     """``(keypoints, scores or None, ids of the observations)`` of one image from its raw
     observations ``chunks`` (one ``(xy, scores)`` per occurrence): snapped to its fixed
     keypoints, extending its existing ones, or new (merged, or raw)."""
@@ -335,7 +338,7 @@ def _image_keypoints(name: str, chunks: list, occ: list[tuple[int, int]], scales
     scale = np.asarray(scales[name], np.float64)
     radius = float(conf["max_error"]) * float(scale.mean())
     # queries in reference mode, and refined-only images with raw_refined, stay raw
-    raw = fixed is not None or bool(conf["raw_refined"] and not lattice.any())
+    raw = (fixed is not None and queries_raw) or bool(conf["raw_refined"] and not lattice.any())
     if fixed is not None and name in fixed:
         kpts = fixed[name]
         return kpts, None, snap_to_fixed(xy, kpts, radius)
@@ -362,7 +365,7 @@ def _write_pair_matches(pairs: Sequence[PairRecord], store, read_side, num_kps: 
     """Build and write the matches of every pair, in order, in the pairs-file orientation;
     returns the number of matches."""
     total = 0
-    for p, rec in enumerate(tqdm(pairs, desc="build matches", disable=not progress,
+    for p, rec in enumerate(tqdm(pairs, desc="build matches", unit="pair", disable=not progress,
                                  mininterval=2)):
         ids0, ids1 = store.get(p, 0), store.get(p, 1)
         scores = read_side(p, 0)[1] if rec.num_matches else np.zeros(0, np.float32)

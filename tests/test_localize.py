@@ -237,3 +237,22 @@ def test_estimate_pose_status_ladder():
     assert estimate_pose(p2d[:0], p3d[:0], camera, 12, conf) == ("no_3d_points", None)
     status, ret = estimate_pose(p2d, p3d, camera, len(p2d), {**conf, "min_num_inliers": 61})
     assert status == "too_few_inliers" and ret["num_inliers"] == 60
+
+
+def test_a_model_that_does_not_fit_the_features_file_is_refused(setup, tmp_path):
+    """The features file grew after triangulation (e.g. match_pairs with extend_keypoints): the
+    matches no longer index the model's 2D points; say so and what to do."""
+    d, views, sfm, queries, _ = setup
+    feats = tmp_path / "feats.h5"
+    feats.write_bytes((d / "feats.h5").read_bytes())
+    db_name = views[0].name
+    kp = h5.read_keypoints(feats, db_name)
+    h5.write_features(feats, db_name, np.concatenate([kp, [[1.0, 2.0]]]).astype(np.float32),
+                      np.ones(len(kp) + 1, np.float32), (313, 471))
+    with pytest.raises(ValueError) as err:
+        localize_sfm.main(sfm, queries, d / "pairs-loc.txt", feats, d / "matches.h5",
+                          tmp_path / "poses.txt")
+    msg = str(err.value)
+    assert db_name in msg and f"{len(kp) + 1} keypoints" in msg and str(len(kp)) in msg
+    assert "Triangulate the model again" in msg and "extend_keypoints" in msg
+    assert not (tmp_path / "poses.txt").exists()

@@ -198,7 +198,7 @@ def test_cli_help():
     assert proc.returncode == 0
     for flag in ["--image_dir", "--images", "--pairs", "--export_dir", "--conf", "--weights",
                  "--features", "--matches", "--features_ref", "--max_kps", "--overwrite",
-                 "casp_aachen"]:
+                 "--extend_keypoints", "casp_aachen"]:
         assert flag in out
 
 
@@ -245,8 +245,8 @@ def test_reference_mode_keeps_database_and_raw_queries(scene, tmp_path):
             i = pos[tuple(pq)]
             assert np.linalg.norm(db_raw[i] - pd) <= radius + 1e-4
 
-    # hloc style: an existing output features file is extended; its keypoints stay as they are
-    # (new ones may be appended), the query is a new image of the extended set
+    # hloc style: the query pairs go into the mapping's own features file; its images keep
+    # their keypoints exactly (nothing appended), the query is a new image of the file
     append_f = tmp_path / "feats_append.h5"
     shutil.copyfile(feats, append_f)
     f2, m2 = match_pairs.main(small_conf(), loc_pairs, query_dir, features=append_f,
@@ -254,7 +254,7 @@ def test_reference_mode_keeps_database_and_raw_queries(scene, tmp_path):
     assert sorted(list_h5_names(f2)) == sorted(NAMES + ["q.jpg"])
     for name in NAMES:
         before = get_keypoints(feats, name)
-        assert np.array_equal(get_keypoints(f2, name)[:len(before)], before)
+        assert np.array_equal(get_keypoints(f2, name).view(np.uint32), before.view(np.uint32))
     for db in ["a.jpg", "sub/c.png"]:
         m, _ = get_matches(m2, "q.jpg", db)
         assert len(m) > 0 and m[:, 0].max() < len(get_keypoints(f2, "q.jpg"))
@@ -298,6 +298,43 @@ def test_overwrite_replaces_outputs_of_another_conf(scene, tmp_path):
     assert (f2, m2) == (f1, m1)
     prov = h5.read_provenance(m2)
     assert prov["fingerprint"] != first and prov["max_kps"] == 10
-    assert prov == h5.read_provenance(f2)
+    prov_f = h5.read_provenance(f2)
+    assert prov_f.pop("matches_files") == [m2.name]  # the matches files indexing f2
+    assert prov == prov_f
     assert all(len(get_keypoints(f2, n)) <= 10 for n in ["a.jpg", "b.jpg"])
     assert 0 < len(get_matches(m2, "a.jpg", "b.jpg")[0]) <= 10
+
+
+def test_a_script_without_main_guard_runs_once_and_quietly(scene, tmp_path):
+    """Workers never re-run the caller's script (hloc's notebooks as plain scripts), and the
+    progress bar counts pairs."""
+    root = scene[0]
+    pairs = tmp_path / "three.txt"
+    pairs.write_text("a.jpg b.jpg\na.jpg sub/c.png\nb.jpg sub/c.png\n")
+    script = tmp_path / "plain_script.py"
+    script.write_text(
+        "from casp_hloc import match_pairs\n"
+        "from casp_hloc.conf import merge\n"
+        "print('TOP LEVEL RAN', flush=True)\n"
+        "conf = merge(match_pairs.confs['casp_sfm'], {'model': {'threshold': 0.0, "
+        "'resize_max': 160}, 'batch_size': 2, 'num_workers': 2})\n"
+        f"match_pairs.main(conf, {str(pairs)!r}, {str(root / 'images')!r}, "
+        f"{str(tmp_path / 'out')!r}, weights='random')\n"
+        "print('SCRIPT DONE', flush=True)\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                          timeout=300)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-3000:]
+    assert out.count("TOP LEVEL RAN") == 1 and "SCRIPT DONE" in out
+    assert "Error" not in out and "Warning" not in out, out[-3000:]
+    assert (tmp_path / "out" / "matches-casp_sfm_three.h5").exists()
+    # the CLI: no runpy warnings from the workers; the bar counts pairs (3), not batches (2)
+    proc = _run_cli(["--image_dir", str(root / "images"), "--pairs", str(pairs), "--export_dir",
+                     str(tmp_path / "cli"), "--weights", "random", "model.threshold=0.0",
+                     "model.resize_max=160", "batch_size=2", "num_workers=2"])
+    log, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, log[-3000:]
+    assert "RuntimeWarning" not in log and "found in sys.modules" not in log, log[-3000:]
+    bar = [line for line in log.replace("\r", "\n").splitlines() if line.startswith("match pairs")]
+    assert bar and "3/3" in bar[-1] and "pair" in bar[-1], bar

@@ -15,6 +15,7 @@ import pytest
 
 from casp_hloc import match_pairs, pairs_from_exhaustive
 from casp_hloc import merge_keypoints as mk
+from casp_hloc.conf import merge
 from casp_hloc.utils import cli, h5, io
 from casp_hloc.utils.parsers import parse_pairs
 from hloc_reader import get_keypoints, get_matches
@@ -26,7 +27,7 @@ P2 = "b.jpg sub/c.png\n"  # both images already have keypoints after P1
 
 @pytest.fixture(scope="module")
 def extended(tmp_path_factory):
-    """P1 then P2 into one export dir, and P2 alone into another."""
+    """P1 then P2 (extend_keypoints) into one export dir, and P2 alone into another."""
     root = tmp_path_factory.mktemp("ext")
     write_images(root / "images")
     (root / "p1.txt").write_text(P1)
@@ -37,8 +38,8 @@ def extended(tmp_path_factory):
     saved.mkdir()
     shutil.copy(f1, saved / f1.name)
     shutil.copy(m1, saved / m1.name)
-    f2, m2 = match_pairs.main(small_conf(), root / "p2.txt", root / "images", root / "run",
-                              weights="random")
+    f2, m2 = match_pairs.main(small_conf(extend_keypoints=True), root / "p2.txt", root / "images",
+                              root / "run", weights="random")
     fa, ma = match_pairs.main(small_conf(), root / "p2.txt", root / "images", root / "alone",
                               weights="random")
     return root, saved / f1.name, saved / m1.name, f2, m1, m2, fa, ma
@@ -81,7 +82,7 @@ def test_kill9_during_extension_then_resume_is_identical(extended, tmp_path):
     (tmp_path / "p2.txt").write_text("b.jpg sub/c.png\na.jpg sub/c.png\nb.jpg a.jpg\n")
     pairs = tmp_path / "p2.txt"  # one new pair, two done by P1 (other file): all matched anew
     args = ["--image_dir", str(root / "images"), "--pairs", str(pairs), "--export_dir", str(out),
-            "--weights", "random", *OVERRIDES, "num_workers=0"]
+            "--weights", "random", "--extend_keypoints", *OVERRIDES, "num_workers=0"]
     proc = _run_cli(args)
     part = out / "matches-casp_sfm_p2.h5.raw" / "part-00000.bin"
     kill_once_written(proc, part)
@@ -446,3 +447,67 @@ def test_exit_status_of_a_failing_cli(capsys, tmp_path):
     assert err.value.code == 1
     assert capsys.readouterr().err.strip() == (
         f"error: Image directory does not exist: {tmp_path / 'none'}")
+
+
+def test_adding_pairs_keeps_every_existing_keypoint(tmp_path):
+    """hloc's meaning (the default): images already in the features file keep their keypoints
+    exactly, so the matches made before (and models triangulated from them) stay valid; new
+    images get keypoints of their own."""
+    write_images(tmp_path / "images")
+    (tmp_path / "p1.txt").write_text("a.jpg b.jpg\n")
+    (tmp_path / "p2.txt").write_text("a.jpg sub/c.png\nb.jpg sub/c.png\na.jpg b.jpg\n")
+    f1, m1 = match_pairs.main(small_conf(), tmp_path / "p1.txt", tmp_path / "images",
+                              tmp_path / "run", weights="random")
+    before = {n: get_keypoints(f1, n) for n in ["a.jpg", "b.jpg"]}
+    m1_bytes = m1.read_bytes()
+    f2, m2 = match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images",
+                              tmp_path / "run", weights="random")
+    assert f2 == f1 and m1.read_bytes() == m1_bytes
+    for name, kp in before.items():
+        assert np.array_equal(get_keypoints(f2, name).view(np.uint32), kp.view(np.uint32))
+    assert len(get_keypoints(f2, "sub/c.png")) > 0  # the new image
+    for a, b in parse_pairs(tmp_path / "p2.txt"):
+        m, _ = get_matches(m2, a, b)
+        assert np.all(m[:, 0] < len(get_keypoints(f2, a))) and np.all(m[:, 1] < len(get_keypoints(f2, b)))
+    # (a, b) is p1's pair, matched again into this other matches file: its matches snap back
+    # onto the keypoints they made (random weights match other lattice nodes in the new pairs,
+    # so only some of those snap onto the fixed keypoints)
+    old = {tuple(m) for m in get_matches(m1, "a.jpg", "b.jpg")[0]}
+    new = {tuple(m) for m in get_matches(m2, "a.jpg", "b.jpg")[0]}
+    assert len(old) > 10 and len(old & new) >= 0.8 * len(old)
+    assert h5.read_provenance(f2)["matches_files"] == sorted([m1.name, m2.name])
+
+
+def test_overwrite_of_the_query_step_keeps_the_mapping(tmp_path):
+    """demo.ipynb's order: map, then match the queries into the same features file with
+    overwrite=True (here with another conf, so that the recomputation is visible)."""
+    write_images(tmp_path / "images")
+    (tmp_path / "map.txt").write_text("a.jpg b.jpg\n")
+    (tmp_path / "loc.txt").write_text("sub/c.png a.jpg\nsub/c.png b.jpg\n")
+    out = tmp_path / "out"
+    feats, m_map = match_pairs.main(small_conf(), tmp_path / "map.txt", tmp_path / "images", out,
+                                    weights="random")
+    db = {n: get_keypoints(feats, n) for n in ["a.jpg", "b.jpg"]}
+    map_bytes = m_map.read_bytes()
+    _, m_loc = match_pairs.main(small_conf(), tmp_path / "loc.txt", tmp_path / "images", out,
+                                weights="random")
+    q_first = get_keypoints(feats, "sub/c.png")
+    assert len(q_first) > 5
+    capped = merge(small_conf(), {"max_kps": 5})
+    f2, m2 = match_pairs.main(capped, tmp_path / "loc.txt", tmp_path / "images", out,
+                              weights="random", overwrite=True)
+    assert (f2, m2) == (feats, m_loc)
+    assert m_map.read_bytes() == map_bytes  # the mapping's pairs, untouched
+    for name, kp in db.items():           # and its keypoints
+        assert np.array_equal(get_keypoints(f2, name).view(np.uint32), kp.view(np.uint32))
+    q = get_keypoints(f2, "sub/c.png")    # the query's keypoints were recomputed (capped)
+    assert 0 < len(q) <= 5
+    for b in ["a.jpg", "b.jpg"]:  # (random weights: few query matches snap onto the db's)
+        m, _ = get_matches(m2, "sub/c.png", b)
+        assert np.all(m[:, 0] < len(q)) and np.all(m[:, 1] < len(db[b]))
+    # the mapping step again with overwrite: a and b are used by the query pairs, so they stay
+    f3, m3 = match_pairs.main(capped, tmp_path / "map.txt", tmp_path / "images", out,
+                              weights="random", overwrite=True)
+    for name, kp in db.items():
+        assert np.array_equal(get_keypoints(f3, name).view(np.uint32), kp.view(np.uint32))
+    assert len(get_matches(m3, "a.jpg", "b.jpg")[0]) > 0

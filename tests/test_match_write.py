@@ -19,8 +19,8 @@ def _job(tmp_path: Path, fed, **extra) -> MatchJob:
     matches = out / "m.h5"
     conf = match_pairs.merge(match_pairs.confs["casp_sfm"], {})
     args = dict(pairs=tuple(fed), fed=tuple(fed), sizes={"a": (64, 64), "b": (64, 64)}, fixed={},
-                grown={}, image_dir=tmp_path, features=out / "f.h5", matches=matches,
-                existing=None, raw_dir=out / "m.h5.raw", journal=out / "m.h5.raw" / "commit.json",
+                grown={}, queries_raw=False, image_dir=tmp_path, features=out / "f.h5",
+                matches=matches, existing=None, registry=("m.h5",), raw_dir=out / "m.h5.raw", journal=out / "m.h5.raw" / "commit.json",
                 conf=conf, max_kps=None, fingerprint="fp", overwrite=False, dist=Dist())
     return MatchJob(**{**args, **extra})
 
@@ -41,7 +41,9 @@ def test_write_merges_the_raw_store_into_both_outputs(tmp_path, monkeypatch):
     matches0 = h5.get_matches(job.matches, "a", "b")[0]
     assert len(matches0) == 3 and len(h5.read_keypoints(job.features, "b")) == 3
     prov = h5.read_provenance(job.matches)
-    assert prov == h5.read_provenance(job.features)
+    prov_f = h5.read_provenance(job.features)
+    assert prov_f.pop("matches_files") == ["m.h5"]  # the features file records who indexes it
+    assert prov == prov_f
     assert (prov["fingerprint"], prov["matcher_fingerprint"], prov["weights"]) == \
         ("fp", "matcher-fp", "w")
     assert not job.raw_dir.exists() and not list(job.features.parent.glob("*.tmp"))

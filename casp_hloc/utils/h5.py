@@ -211,6 +211,16 @@ def has_keypoints(path, name: str) -> bool:
         return isinstance(obj, h5py.Group) and KEYPOINTS in obj
 
 
+def num_keypoints(path, name: str) -> int | None:
+    """Number of keypoints of ``name`` in ``path`` (None when it has none), without reading them."""
+    with open_h5(path) as hfile:
+        obj = hfile.get(name)
+        if not isinstance(obj, h5py.Group) or KEYPOINTS not in obj:
+            return None
+        shape = obj[KEYPOINTS].shape
+    return int(np.prod(shape) // 2)
+
+
 def read_keypoints(path, name: str) -> np.ndarray:
     """(K, 2) float32 keypoints of ``name`` (hloc convention; float16 files are upcast)."""
     with open_h5(path) as hfile:
@@ -365,6 +375,26 @@ def stored_pairs(path, pairs: Sequence[tuple[str, str]]) -> set[int]:
     format; raises :class:`PairKeyCollision` when a key holds another pair than the one asked)."""
     with open_h5(path) as hfile:
         return {i for i, (a, b) in enumerate(pairs) if has_pair(hfile, a, b)}
+
+
+def list_pairs(path) -> list[tuple[str, str]] | None:
+    """``(name0, name1)`` of every pair stored in ``path``, from the names each pair group records
+    (:func:`write_matches`); None when a pair does not record them (hloc's files, whose flattened
+    keys cannot be split back into names)."""
+    pairs: list[tuple[str, str]] = []
+    unknown = []
+
+    def visit(key, obj):
+        if isinstance(obj, h5py.Group) and MATCHES0 in obj:
+            pair = stored_pair_names(hfile, key)
+            if pair is None:
+                unknown.append(key)
+            else:
+                pairs.append(pair)
+
+    with open_h5(path) as hfile:
+        hfile.visititems(visit)
+    return None if unknown else sorted(pairs)
 
 
 # ------------------------------------------------------------------------------------ provenance

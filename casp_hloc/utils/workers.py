@@ -3,7 +3,9 @@
 Workers decode and resize images (numpy + OpenCV) while the main process runs the network. They
 are forked from one fork server (:func:`worker_context`), run one thread each
 (:func:`casp_hloc.utils.cpu.worker_init`) and end when the process that started them dies, also
-by SIGKILL (:func:`die_with_parent`).
+by SIGKILL (:func:`die_with_parent`). They never run the caller's main module
+(:func:`iterate`): a plain script without ``if __name__ == "__main__":`` works, and
+``python -m casp_hloc.<step>`` prints no runpy warnings.
 """
 from __future__ import annotations
 
@@ -16,7 +18,9 @@ import signal
 import sys
 import threading
 import time
-from typing import Sequence
+import types
+from contextlib import contextmanager
+from typing import Iterator, Sequence
 
 import torch
 
@@ -91,3 +95,31 @@ def loader(dataset, num_workers: int, preload: Sequence[str] = ()) -> torch.util
         dataset, batch_size=None, shuffle=False, num_workers=num_workers, collate_fn=_identity,
         worker_init_fn=functools.partial(_worker_init, os.getpid()) if num_workers else None,
         multiprocessing_context=worker_context(preload) if num_workers else None)
+
+
+@contextmanager
+def main_module_hidden() -> Iterator[None]:
+    """While worker processes start: ``__main__`` is a bare module, so that "spawn" and
+    "forkserver" children do not re-run the caller's script (or re-import the ``-m`` module).
+
+    The workers unpickle only objects of this package (datasets, init functions), never
+    something of ``__main__``, so they need nothing of it; without this a script with top-level
+    calls and no main guard would run again in every worker (and start workers itself)."""
+    real = sys.modules.get("__main__")
+    sys.modules["__main__"] = types.ModuleType("__main__")
+    try:
+        yield
+    finally:
+        if real is None:
+            sys.modules.pop("__main__", None)
+        else:
+            sys.modules["__main__"] = real
+
+
+def iterate(dataset, num_workers: int, preload: Sequence[str] = ()) -> Iterator:
+    """The items of ``dataset`` in order, computed by ``num_workers`` worker processes (see
+    :func:`loader`), started without the caller's main module (:func:`main_module_hidden`)."""
+    data = loader(dataset, num_workers, preload)
+    with main_module_hidden():
+        items = iter(data)  # starts the workers (and the fork server, once per process)
+    yield from items
