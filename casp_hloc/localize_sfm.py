@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -223,7 +224,7 @@ def _model_ids(retrieved: list[str], name_to_id: dict, missing_db: set) -> list[
 
 
 def check_model_fits(model: colmap.SfMModel, db_ids: set[int], features_file, features: Path,
-                     reference_sfm: Path) -> None:
+                     reference_sfm: str) -> None:
     """Refuse a model whose database images have another number of keypoints than in the
     features file: the matches index that file, so their indices would point at other 2D points
     (or beyond the model's)."""
@@ -241,26 +242,55 @@ def check_model_fits(model: colmap.SfMModel, db_ids: set[int], features_file, fe
                 "fixed).")
 
 
-def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: Path,
+def hloc_config(config: dict | None) -> dict:
+    """hloc's ``config`` of ``localize_sfm.main`` (``{"estimation": {"ransac": {...}},
+    "refinement": {...}}``, pycolmap's option names) as an override of our conf; options that
+    have no meaning here are refused by name."""
+    if not config:
+        return {}
+    unknown = sorted(set(config) - {"estimation", "refinement"})
+    estimation = dict(config.get("estimation") or {})
+    unknown += [f"estimation.{k}" for k in sorted(set(estimation) - {"ransac"})]
+    if unknown:
+        raise ValueError(f"config: unsupported hloc option(s) {', '.join(unknown)} (supported: "
+                         "estimation.ransac.{max_error, min_inlier_ratio}, refinement."
+                         "{refine_focal_length, refine_extra_params})")
+    out: dict = {}
+    if "ransac" in estimation:
+        out["ransac"] = dict(estimation["ransac"])
+    if config.get("refinement"):
+        out["refinement"] = dict(config["refinement"])
+    return out
+
+
+def main(reference_sfm, queries: Path | list, retrieval: Path, features: Path,
          matches: Path, results: Path, ransac_thresh: float | None = None,
          covisibility_clustering: bool | None = None, prepend_camera_name: bool = False,
-         conf: dict | None = None, min_num_inliers: int | None = None,
-         fallback: bool | None = None, overwrite: bool = False) -> Path:
+         config: dict | None = None, conf: dict | None = None,
+         min_num_inliers: int | None = None, fallback: bool | None = None,
+         overwrite: bool = False) -> Path:
     """Localize every query of ``queries`` (a query list with intrinsics, a glob of several such
-    lists as hloc takes them, or a list of ``(name, camera dict)``) and write the poses file
-    ``results``; returns ``results``.
-    The positional order is hloc's.
+    lists as hloc takes them, or a list of ``(name, camera dict)``) against ``reference_sfm``
+    (a model directory or a ``pycolmap.Reconstruction``, e.g. what ``triangulation.main``
+    returned) and write the poses file ``results``; returns ``results``.
+    The positional order and ``config`` (:func:`hloc_config`) are hloc's.
 
     ``conf`` overrides ``confs["default"]``; ``ransac_thresh`` (px),
     ``covisibility_clustering``, ``min_num_inliers`` and ``fallback`` override the conf when
     given. Queries that fail get a fallback pose line (unless ``fallback`` is off) and are
     listed in the summary/logs."""
+    if config:
+        conf = merge(merge(confs["default"], conf or {}), hloc_config(config))
     conf = _with_arguments(conf, ransac_thresh, covisibility_clustering, min_num_inliers, fallback)
     results = Path(results)
-    inputs = {"reference_sfm": str(reference_sfm), "retrieval": str(retrieval),
+    in_memory = colmap.is_reconstruction(reference_sfm) and not isinstance(reference_sfm,
+                                                                           os.PathLike)
+    inputs = {"reference_sfm": "<pycolmap.Reconstruction in memory>" if in_memory
+              else str(reference_sfm), "retrieval": str(retrieval),
               "features": str(features), "matches": str(matches)}
-    io.require_paths(((reference_sfm, "reference model"), (retrieval, "retrieval/pairs file"),
-                     (features, "features file"), (matches, "matches file")))
+    io.require_paths(([] if in_memory else [(reference_sfm, "reference model")]) +
+                     [(retrieval, "retrieval/pairs file"), (features, "features file"),
+                      (matches, "matches file")])
     previous_run_done(results, conf, inputs, overwrite, skip_same=False)  # localizing again is cheap
     logger.info("Localization conf: %s", to_json(conf))
     t0 = time.perf_counter()
@@ -271,7 +301,7 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     model = colmap.read_model(reference_sfm)
     name_to_id = model.name_to_id()
     logger.info("Localizing %d queries against %s (%d images, %d points).", len(query_list),
-                reference_sfm, len(model.images), len(model.point3D_ids))
+                inputs["reference_sfm"], len(model.images), len(model.point3D_ids))
     log_pnp_threshold(conf["ransac"]["max_error"],
                       [max(int(c["width"]), int(c["height"])) for _, c in query_list],
                       conf["min_num_inliers"])
@@ -281,7 +311,7 @@ def main(reference_sfm: Path, queries: Path | list, retrieval: Path, features: P
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
         check_model_fits(model, {name_to_id[n] for q, _ in query_list
                                  for n in ret_dict.get(q, []) if n in name_to_id},
-                         ff, features, reference_sfm)
+                         ff, features, inputs["reference_sfm"])
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
             db_ids = _model_ids(ret_dict.get(qname, []), name_to_id, missing_db)
             log = logs[qname] = _localize_query(model, qname, qcam, db_ids, ff, fm, conf, features)

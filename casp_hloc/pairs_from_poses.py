@@ -64,8 +64,14 @@ def pairs_from_poses(names: list[str], centers: np.ndarray, directions: np.ndarr
 
 
 def main(model: Path, output: Path, num_matched: int, max_angle: float = 45.0,
-         fill: bool = True) -> Path:
-    """Write the pose-based pairs of the registered images of ``model`` into ``output``."""
+         fill: bool = True, rotation_threshold: float | None = None) -> Path:
+    """Write the pose-based pairs of the registered images of ``model`` into ``output``.
+
+    ``rotation_threshold`` (hloc's name) sets ``max_angle``; note that the angle compared here
+    is that between the viewing directions, hloc's is the full relative rotation (the same for
+    cameras that differ by yaw and pitch only, smaller here when they also roll)."""
+    if rotation_threshold is not None:
+        max_angle = float(rotation_threshold)
     logger.info("Reading the COLMAP model %s...", model)
     rec = colmap.read_model(model, with_points2D=False)
     ims = sorted((im for im in rec.images.values() if im.registered), key=lambda im: im.name)
@@ -91,9 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", type=Path, required=True, help="COLMAP model directory")
     parser.add_argument("--output", type=Path, required=True, help="pairs file to write")
     parser.add_argument("--num_matched", type=int, required=True, help="pairs per image")
-    parser.add_argument("--max_angle", type=float, default=45.0,
+    parser.add_argument("--max_angle", "--rotation_threshold", type=float, default=45.0,
+                        dest="max_angle",
                         help="largest viewing-direction difference in degrees, default "
-                             "%(default)s")
+                             "%(default)s (--rotation_threshold: hloc's name)")
     parser.add_argument("--no_fill", dest="fill", action="store_false",
                         help="do not complete images with too few neighbours within the angle")
     return parser

@@ -213,11 +213,12 @@ class _Job:
     inputs: dict
     overwrite: bool
     verbose: bool
+    model_dir: Path | None = None  # where the model goes (default: outputs/sfm)
     timings: dict = field(default_factory=dict)
 
     @property
     def sfm_dir(self) -> Path:
-        return self.outputs / "sfm"
+        return self.model_dir if self.model_dir is not None else self.outputs / "sfm"
 
     @property
     def summary_path(self) -> Path:
@@ -230,15 +231,18 @@ class _Job:
         self.timings[step] = time.perf_counter() - t0
 
 
-def _image_names(images: Path, image_list: Path | None, camera_mode: str,
-                 features: Path | None, matches: Path | None) -> list[str]:
-    """The images to reconstruct (checked to exist, at least 2) after checking the arguments."""
-    if camera_mode not in colmap.CAMERA_MODES:
-        raise ValueError(f"camera_mode must be one of {colmap.CAMERA_MODES}, got {camera_mode!r}")
+def _image_names(images: Path, image_list, features: Path | None,
+                 matches: Path | None) -> list[str]:
+    """The images to reconstruct (checked to exist, at least 2) after checking the arguments;
+    ``image_list``: a file of names, a list of names (hloc), or None (every image)."""
     if (features is None) != (matches is None):
         raise ValueError("Give both --features and --matches (precomputed), or neither")
-    names = (parse_image_list(image_list, with_intrinsics=False) if image_list is not None
-             else list_images(images))
+    if image_list is None:
+        names = list_images(images)
+    elif isinstance(image_list, (list, tuple)):
+        names = [str(n) for n in image_list]
+    else:
+        names = parse_image_list(image_list, with_intrinsics=False)
     for n in names:
         if not (images / n).is_file():
             raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
@@ -255,11 +259,20 @@ def _already_done(job: _Job) -> bool:
     return old is not None and old.get("status") == "ok" and (job.sfm_dir / "images.bin").exists()
 
 
-def _pairs(job: _Job, pairs: Path | None, precomputed: bool) -> tuple[list, Path, bool]:
-    """``(pairs, pairs file, skip pairs missing from the matches)``: the given pairs file, or
-    pairs chosen by :func:`pairs_for_images` (written to ``pairs-sfm.txt``)."""
+def _pairs(job: _Job, pairs: Path | None, precomputed: bool, listed: bool
+           ) -> tuple[list, Path, bool]:
+    """``(pairs, pairs file, skip pairs missing from the matches)``: the given pairs file (with
+    an image list (``listed``): its pairs between listed images, written to ``pairs-sfm.txt``
+    when that drops any), or pairs chosen by :func:`pairs_for_images` (``pairs-sfm.txt``)."""
     if pairs is not None:
-        return parse_pairs(pairs), Path(pairs), False
+        pair_list = parse_pairs(pairs)
+        known = set(job.names)
+        kept = [p for p in pair_list if p[0] in known and p[1] in known] if listed else pair_list
+        if len(kept) == len(pair_list):
+            return pair_list, Path(pairs), False
+        logger.info("%d of the %d pairs of %s have an image outside the image list: skipped.",
+                    len(pair_list) - len(kept), len(pair_list), pairs)
+        return kept, write_pairs(job.outputs / "pairs-sfm.txt", kept), False
     pair_list = pairs_for_images(job.names, **job.conf["pairs"])
     pairs_path = write_pairs(job.outputs / "pairs-sfm.txt", pair_list)
     logger.info("%d pairs for %d images (%s).", len(pair_list), len(job.names),
@@ -379,32 +392,41 @@ def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
 # ----------------------------------------------------------------------------- main
 def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict | None = None,
          camera_mode: str = "auto", camera_model: str = "SIMPLE_RADIAL",
-         camera_params: str | None = None, image_list: Path | None = None,
+         camera_params: str | None = None, image_list: Path | list[str] | None = None,
          features: Path | None = None, matches: Path | None = None, weights: str | None = None,
-         overwrite: bool = False, verbose: bool = False) -> Path:
-    """Images -> pairs -> CasP matches -> COLMAP model; returns ``outputs / "sfm"``.
+         overwrite: bool = False, verbose: bool = False,
+         sfm_dir: Path | None = None) -> colmap.Reconstruction:
+    """Images -> pairs -> CasP matches -> COLMAP model in ``sfm_dir`` (default
+    ``outputs / "sfm"``), returned as a ``pycolmap.Reconstruction`` that also stands for that
+    directory (:class:`casp_hloc.colmap.Reconstruction`). hloc's argument order is
+    :func:`casp_hloc.reconstruction.main`.
 
-    ``conf`` overrides ``confs["casp_sfm"]``. ``camera_params`` (e.g. "f,cx,cy,k", COLMAP
-    convention) fixes the initial intrinsics of ``camera_model``. ``features`` + ``matches``
-    (hloc h5, pixel centres at integers) skip matching. Raises :class:`ReconstructionError`
-    (after writing ``summary.json``) when no model can be built."""
+    ``conf`` overrides ``confs["casp_sfm"]``. ``camera_mode``: one of ``CAMERA_MODES`` or hloc's
+    ``pycolmap.CameraMode``. ``camera_params`` (e.g. "f,cx,cy,k", COLMAP convention) fixes the
+    initial intrinsics of ``camera_model``. ``image_list``: a file or a list of names.
+    ``features`` + ``matches`` (hloc h5, pixel centres at integers) skip matching. Raises
+    :class:`ReconstructionError` (after writing ``summary.json``) when no model can be
+    built."""
     conf = merge(confs["casp_sfm"], conf or {})
     images, outputs = Path(image_dir), Path(outputs)
-    names = _image_names(images, image_list, camera_mode, features, matches)
+    camera_mode = colmap.camera_mode_name(camera_mode)
+    names = _image_names(images, image_list, features, matches)
     outputs.mkdir(parents=True, exist_ok=True)
     inputs = {"images": str(images), "pairs": str(pairs) if pairs else None,
               "features": str(features) if features else None,
               "matches": str(matches) if matches else None, "camera_mode": camera_mode,
               "camera_model": camera_model, "camera_params": camera_params,
               "weights": weights, "num_images": len(names)}
-    job = _Job(conf, images, outputs, names, inputs, overwrite, verbose)
+    job = _Job(conf, images, outputs, names, inputs, overwrite, verbose,
+               Path(sfm_dir) if sfm_dir is not None else None)
     if _already_done(job):
         logger.info("Reconstruction already done in %s; skipping.", job.sfm_dir)
-        return job.sfm_dir
+        return colmap.Reconstruction(job.sfm_dir)
     logger.info("Reconstruct conf: %s", to_json(conf))
     colmap.check_version()
     with job.timed("pairs"):
-        pair_list, pairs_path, skip_missing = _pairs(job, pairs, features is not None)
+        pair_list, pairs_path, skip_missing = _pairs(job, pairs, features is not None,
+                                                     image_list is not None)
     with job.timed("matching"):
         if features is None:
             features, matches = _match(job, pairs_path, weights)
@@ -421,7 +443,7 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
     if not models:
         _fail(job, summary, db_stats, attempts)
     _finish(job, summary, models)
-    return job.sfm_dir
+    return colmap.Reconstruction(job.sfm_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -433,8 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="pairs file, default: generated (see module docs)")
     parser.add_argument("--conf", default="casp_sfm", choices=list(confs),
                         help="preset, default: %(default)s")
-    parser.add_argument("--camera_mode", default="auto", choices=colmap.CAMERA_MODES,
-                        help="how images share cameras, default: %(default)s")
+    parser.add_argument("--camera_mode", default="auto", type=str.lower,
+                        choices=colmap.CAMERA_MODES,
+                        help="how images share cameras (hloc's SINGLE etc. too), "
+                             "default: %(default)s")
     parser.add_argument("--camera_model", default="SIMPLE_RADIAL",
                         help="COLMAP camera model, default: %(default)s")
     parser.add_argument("--camera_params", default=None,
@@ -456,7 +480,7 @@ def cli(argv=None) -> Path | None:
     args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
     try:
-        out = main(conf=conf, **args)
+        out = main(conf=conf, **args).path
     except ReconstructionError as e:
         print(f"Reconstruction failed: {e}", file=sys.stderr)
         sys.exit(1)

@@ -239,16 +239,32 @@ def _log_stats(sfm_dir: Path, stats: dict) -> None:
 def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Path,
          features: Path, matches: Path, conf: dict | None = None,
          max_epipolar_error: float | None = None, min_match_score: float | None = None,
-         overwrite: bool = False, verbose: bool = False) -> Path:
+         overwrite: bool = False, verbose: bool = False,
+         skip_geometric_verification: bool = False, estimate_two_view_geometries: bool = False,
+         mapper_options: dict | None = None) -> colmap.Reconstruction:
     """Triangulate ``features``/``matches`` of ``pairs`` with the fixed poses of
-    ``reference_model``; write the model into ``sfm_dir`` and return ``sfm_dir``. The
-    positional order is hloc's; ``image_dir`` (None allowed) only gives point colours.
+    ``reference_model``; write the model into ``sfm_dir`` and return it as a
+    ``pycolmap.Reconstruction`` (as hloc's; it also stands for ``sfm_dir``, see
+    :class:`casp_hloc.colmap.Reconstruction`). The positional order is hloc's; ``image_dir``
+    (None allowed) only gives point colours.
 
     ``conf`` overrides ``confs["default"]`` (strict keys); ``max_epipolar_error`` (px) and
-    ``min_match_score`` override the conf when given. Keypoints are hloc-convention pixels.
-    A finished ``sfm_dir`` with the same conf and inputs is returned as is; one made with
-    another conf raises unless ``overwrite``."""
+    ``min_match_score`` override the conf when given; hloc's keywords too:
+    ``skip_geometric_verification`` (verification "none"), ``estimate_two_view_geometries``
+    (COLMAP RANSAC instead of the known-pose filter), ``mapper_options`` (merged into
+    ``conf["mapper"]``, COLMAP's IncrementalPipelineOptions). Keypoints are hloc-convention
+    pixels. A finished ``sfm_dir`` with the same conf and inputs is returned as is; one made
+    with another conf raises unless ``overwrite``."""
     conf = _with_arguments(conf, max_epipolar_error, min_match_score)
+    if skip_geometric_verification and estimate_two_view_geometries:
+        raise ValueError("skip_geometric_verification and estimate_two_view_geometries "
+                         "exclude each other")
+    if skip_geometric_verification:
+        conf["verification"] = "none"
+    elif estimate_two_view_geometries:
+        conf["verification"] = "ransac"
+    if mapper_options:
+        conf["mapper"] = merge(conf["mapper"], mapper_options)
     sfm_dir, reference_model = Path(sfm_dir), Path(reference_model)
     io.require_paths(((reference_model, "reference model"), (pairs, "pairs file"),
                      (features, "features file"), (matches, "matches file")))
@@ -257,7 +273,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     record = sfm_dir / "triangulation.json"
     if _check_resume(record, conf, inputs, overwrite) is not None:
         logger.info("Triangulation already done in %s (same conf); skipping.", sfm_dir)
-        return sfm_dir
+        return colmap.Reconstruction(sfm_dir)
     logger.info("Triangulation conf: %s", to_json(conf))
     colmap.check_version()
     sfm_dir.mkdir(parents=True, exist_ok=True)
@@ -271,15 +287,17 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                   "time_s": time.perf_counter() - t0})
     _log_stats(sfm_dir, stats)
     records.write_record(record, {"conf": records.jsonable(conf), "inputs": inputs, "stats": stats})
-    return sfm_dir
+    return colmap.Reconstruction(sfm_dir)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m casp_hloc.triangulation",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--sfm_dir", type=Path, required=True, help="output model directory")
-    parser.add_argument("--reference_model", type=Path, required=True,
-                        help="COLMAP model with the known poses and intrinsics")
+    parser.add_argument("--reference_model", "--reference_sfm_model", type=Path, required=True,
+                        dest="reference_model",
+                        help="COLMAP model with the known poses and intrinsics "
+                             "(--reference_sfm_model: hloc's name)")
     parser.add_argument("--pairs", type=Path, required=True, help="pairs file to triangulate")
     parser.add_argument("--features", type=Path, required=True, help="features h5")
     parser.add_argument("--matches", type=Path, required=True, help="matches h5")
@@ -291,6 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="known-pose filter threshold in px (overrides the conf)")
     parser.add_argument("--min_match_score", type=float, default=None,
                         help="drop matches scoring <= this (overrides the conf)")
+    parser.add_argument("--skip_geometric_verification", action="store_true",
+                        help="no verification of the matches (hloc's flag)")
+    parser.add_argument("--estimate_two_view_geometries", action="store_true",
+                        help="COLMAP RANSAC instead of the known-pose filter (hloc's flag)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--verbose", action="store_true", help="show COLMAP's output")
     parser.add_argument("overrides", nargs="*", default=[],
@@ -301,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 def cli(argv=None) -> Path:
     args = vars(parse_args(build_parser(), argv))
     conf = merge(confs[args.pop("conf")], parse_overrides(args.pop("overrides")))
-    out = main(conf=conf, **args)
+    out = main(conf=conf, **args).path
     stats = json.loads((out / "triangulation.json").read_text())["stats"]
     print(f"Triangulated {stats['num_points3D']} points, track length "
           f"{stats['mean_track_length']:.2f}, reprojection error "

@@ -256,3 +256,22 @@ def test_a_model_that_does_not_fit_the_features_file_is_refused(setup, tmp_path)
     assert db_name in msg and f"{len(kp) + 1} keypoints" in msg and str(len(kp)) in msg
     assert "Triangulate the model again" in msg and "extend_keypoints" in msg
     assert not (tmp_path / "poses.txt").exists()
+
+
+def test_hlocs_config_and_an_in_memory_reconstruction(setup, tmp_path):
+    """hloc's call: ``config=`` and the Reconstruction that triangulation.main returned (here a
+    plain pycolmap one, as hloc's steps give)."""
+    import pycolmap
+    d, views, sfm, queries, gt = setup
+    rec = pycolmap.Reconstruction(str(sfm))
+    results = localize_sfm.main(rec, queries, d / "pairs-loc.txt", d / "feats.h5",
+                                d / "matches.h5", tmp_path / "poses.txt",
+                                config={"estimation": {"ransac": {"max_error": 6.0}}})
+    report = evaluate.evaluate(results, gt, "aachen")
+    assert report["num_localized"] == len(QUERIES)
+    assert all(r < 0.005 and t < 1e-3 for r, t in report["errors"].values())
+    summary = json.loads((tmp_path / "poses.txt_summary.json").read_text())
+    assert summary["conf"]["ransac"]["max_error"] == 6.0
+    with pytest.raises(ValueError, match="estimation.foo"):
+        localize_sfm.main(rec, queries, d / "pairs-loc.txt", d / "feats.h5", d / "matches.h5",
+                          tmp_path / "p2.txt", config={"estimation": {"foo": 1}})

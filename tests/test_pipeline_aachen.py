@@ -152,6 +152,13 @@ def test_pairs_from_poses_picks_near_cameras_looking_alike(tmp_path):
     assert sorted(got["back.jpg"]) == ["c0.jpg", "c1.jpg"]  # nobody looks alike: filled by distance
     out = pairs_from_poses.main(model, tmp_path / "q.txt", num_matched=2, fill=False)
     assert "back.jpg" not in out.read_text()
+    # hloc's keyword and flag name for the angle: back.jpg (180 deg off) pairs only at 180
+    out = pairs_from_poses.main(model, tmp_path / "r.txt", num_matched=2, fill=False,
+                                rotation_threshold=180)
+    assert "back.jpg" in out.read_text()
+    out = pairs_from_poses.cli(["--model", str(model), "--output", str(tmp_path / "s.txt"),
+                                "--num_matched", "2", "--no_fill", "--rotation_threshold", "180"])
+    assert out.read_text() == (tmp_path / "r.txt").read_text()
 
 
 def test_random_weights_end_to_end_then_resume(dataset, tmp_path):

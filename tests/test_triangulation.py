@@ -146,3 +146,36 @@ def test_cli(setup, tmp_path):
     rec = json.loads((out / "triangulation.json").read_text())
     assert rec["conf"]["max_epipolar_error"] == 2.0
     assert rec["conf"]["mapper"]["triangulation"]["min_angle"] == 2.0
+
+
+@pytest.mark.parametrize("keyword, verification", [("skip_geometric_verification", "none"),
+                                                   ("estimate_two_view_geometries", "ransac")])
+def test_hloc_keywords_and_return_type(setup, tmp_path, keyword, verification):
+    """hloc's call form: its keywords, and a pycolmap.Reconstruction back (for viz_3d) that
+    still stands for the model directory."""
+    import pycolmap
+    d, views, tracks, ref, _ = setup
+    model = triangulation.main(tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5",
+                               d / "matches.h5", conf=FAST, **{keyword: True},
+                               mapper_options={"triangulation": {"min_angle": 2.5}})
+    assert isinstance(model, pycolmap.Reconstruction) and model.num_points3D() > 300
+    assert model.num_reg_images() == len(views)
+    rec = json.loads((model / "triangulation.json").read_text())
+    assert rec["conf"]["verification"] == verification
+    assert rec["conf"]["mapper"]["triangulation"]["min_angle"] == 2.5
+    assert triangulation.main(tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5",
+                              d / "matches.h5", conf=FAST, **{keyword: True},
+                              mapper_options={"triangulation": {"min_angle": 2.5}}) == model.path
+    with pytest.raises(ValueError, match="exclude each other"):
+        triangulation.main(tmp_path / "x", ref, None, d / "pairs.txt", d / "feats.h5",
+                           d / "matches.h5", skip_geometric_verification=True,
+                           estimate_two_view_geometries=True)
+
+
+def test_cli_takes_hlocs_flag_names(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    out = triangulation.cli(["--sfm_dir", str(tmp_path / "sfm"), "--reference_sfm_model", str(ref),
+                             "--pairs", str(d / "pairs.txt"), "--features", str(d / "feats.h5"),
+                             "--matches", str(d / "matches.h5"), "--skip_geometric_verification",
+                             "num_threads=1"])
+    assert json.loads((out / "triangulation.json").read_text())["conf"]["verification"] == "none"

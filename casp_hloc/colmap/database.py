@@ -14,6 +14,16 @@ from .version import colmap_logging
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
 
 
+def camera_mode_name(mode) -> str:
+    """``mode`` as one of :data:`CAMERA_MODES`: our names, hloc's ``pycolmap.CameraMode`` members
+    (``CameraMode.SINGLE``) or their names in any case (``"SINGLE"``)."""
+    name = str(getattr(mode, "name", mode)).lower()
+    if name not in CAMERA_MODES:
+        raise ValueError(f"camera_mode must be one of {CAMERA_MODES} (or pycolmap.CameraMode), "
+                         f"got {mode!r}")
+    return name
+
+
 def _reset(database_path: Path) -> None:
     """Remove the database (and its -wal/-shm files) and make its folder."""
     for suffix in ("", "-wal", "-shm"):

@@ -1,6 +1,7 @@
 """COLMAP models as plain numpy (:class:`SfMModel`): reading, writing, stats, covisibility."""
 from __future__ import annotations
 
+import os
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,11 +75,51 @@ class SfMModel:
         return self.xyz[self._order[pos]]
 
 
-def read_model(path: str | Path, with_points2D: bool = True, with_xys: bool = False) -> SfMModel:
-    """Read a COLMAP model directory (binary or text; legacy 3-file models too).
+class Reconstruction(pycolmap.Reconstruction):
+    """The model a step wrote, read back: a ``pycolmap.Reconstruction`` (what hloc's
+    ``triangulation.main`` / ``reconstruction.main`` return, e.g. for its ``viz_3d``) that also
+    stands for its directory ``path``: ``os.fspath``, ``Path(...)``, ``/``, ``str`` and ``==``
+    act on the path, so code written for the path these steps returned before keeps working."""
+
+    def __init__(self, path: str | Path):
+        super().__init__(str(path))
+        self.path = Path(path)
+
+    def __fspath__(self) -> str:
+        return str(self.path)
+
+    def __truediv__(self, other) -> Path:
+        return self.path / other
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+    def __repr__(self) -> str:
+        return (f"Reconstruction({str(self.path)!r}: {self.num_reg_images()} registered images, "
+                f"{self.num_points3D()} points)")
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, (str, os.PathLike)):
+            return self.path == Path(other)
+        return self is other
+
+    def __hash__(self) -> int:
+        return hash(self.path)
+
+
+def is_reconstruction(obj) -> bool:
+    """Whether ``obj`` is a ``pycolmap.Reconstruction`` (e.g. one of hloc's, held in memory)."""
+    return isinstance(obj, pycolmap.Reconstruction)
+
+
+def read_model(path, with_points2D: bool = True, with_xys: bool = False) -> SfMModel:
+    """Read a COLMAP model directory (binary or text; legacy 3-file models too), or take a
+    ``pycolmap.Reconstruction`` already in memory (hloc's steps return them).
 
     ``with_points2D``: per-image ``point3D_ids``; ``with_xys``: also the keypoint positions
     (hloc convention), which costs a Python loop over every 2D point."""
+    if is_reconstruction(path) and not isinstance(path, os.PathLike):
+        return model_from_reconstruction(path, None, with_points2D, with_xys)
     path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"COLMAP model directory does not exist: {path}")
@@ -146,9 +187,10 @@ def write_model(output_dir: str | Path, cameras: Mapping[int, Mapping],
     return output_dir
 
 
-def model_stats(model: str | Path | SfMModel) -> dict:
+def model_stats(model) -> dict:
     """Summary numbers of a model: images, registered images, points, observations,
-    mean track length, mean reprojection error (px)."""
+    mean track length, mean reprojection error (px). ``model``: a directory, a
+    ``pycolmap.Reconstruction`` or an :class:`SfMModel`."""
     m = read_model(model, with_points2D=False) if not isinstance(model, SfMModel) else model
     n_obs = int(m.track_lengths.sum())
     return {
