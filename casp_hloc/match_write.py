@@ -45,9 +45,12 @@ def write(job: MatchJob, store: RawStore) -> None:
     stats = outputs.merge(provenance, need)
     io.commit(job.journal, [(outputs.tmp_f, job.features), (outputs.tmp_m, job.matches)])
     kps = np.array(list(stats["keypoints"].values()))
-    logger.info("Wrote %s (%d images, %.0f keypoints/image) and %s (%d pairs, %d matches, %.0f "
-                "per pair).", job.features, len(kps), kps.mean() if len(kps) else 0, job.matches,
-                len(job.pairs), stats["matches"], stats["matches"] / max(len(job.pairs), 1))
+    # the files as they now are (an extended file holds more than this run's pairs and images)
+    num_images, num_pairs = len(h5.list_h5_names(job.features)), len(h5.list_h5_names(job.matches))
+    logger.info("Wrote %s (%d images; this run: %d images, %.0f keypoints/image) and %s (%d pairs; "
+                "this run: %d pairs, %d matches, %.0f per pair).", job.features, num_images,
+                len(kps), kps.mean() if len(kps) else 0, job.matches, num_pairs, len(job.pairs),
+                stats["matches"], stats["matches"] / max(len(job.pairs), 1))
     if not job.conf["keep_raw"]:
         shutil.rmtree(job.raw_dir, ignore_errors=True)
 

@@ -511,3 +511,18 @@ def test_overwrite_of_the_query_step_keeps_the_mapping(tmp_path):
     for name, kp in db.items():
         assert np.array_equal(get_keypoints(f3, name).view(np.uint32), kp.view(np.uint32))
     assert len(get_matches(m3, "a.jpg", "b.jpg")[0]) > 0
+
+
+def test_the_summary_describes_the_files_as_they_now_are(tmp_path, caplog):
+    write_images(tmp_path / "images")
+    (tmp_path / "p1.txt").write_text("a.jpg b.jpg\n")
+    (tmp_path / "p2.txt").write_text("a.jpg sub/c.png\n")
+    out = {"features": tmp_path / "f.h5", "matches": tmp_path / "m.h5"}
+    match_pairs.main(small_conf(), tmp_path / "p1.txt", tmp_path / "images", weights="random",
+                     **out)
+    with caplog.at_level(logging.INFO, logger="casp_hloc"):
+        match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images",
+                         weights="random", **out)
+    line = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Wrote")][-1]
+    assert "f.h5 (3 images; this run: 2 images" in line, line
+    assert "m.h5 (2 pairs; this run: 1 pairs" in line, line
