@@ -144,6 +144,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
     pairs, image_dir = Path(pairs), Path(image_dir)
     if max_kps is None:
         max_kps = conf["max_kps"]
+    check_conf(conf, max_kps)
     max_kps = None if not max_kps else int(max_kps)
     features, matches = _output_paths(conf, pairs, export_dir, features, matches)
     if not image_dir.is_dir():
@@ -184,6 +185,31 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             return features, matches
     finally:
         dist.close()
+
+
+def check_conf(conf: dict, max_kps) -> None:
+    """Refuse values that cannot mean anything (instead of running on them), naming the key."""
+    def bad(key: str, value, rule: str) -> None:
+        raise ValueError(f"{key}={value!r}: must be {rule}")
+
+    for key in ("batch_size",):
+        if not isinstance(conf[key], int) or conf[key] < 1:
+            bad(key, conf[key], "an integer >= 1")
+    if not isinstance(conf["num_workers"], int) or conf["num_workers"] < 0:
+        bad("num_workers", conf["num_workers"], "an integer >= 0")
+    if max_kps is not None and (not isinstance(max_kps, int) or max_kps < 0):
+        bad("max_kps", max_kps, "None, 0 (no cap) or a positive integer")
+    cell = conf["merge"]["cell_size"]
+    if not isinstance(cell, int) or cell < 1:
+        bad("merge.cell_size", cell, "an integer >= 1 (lattice nodes per cell side)")
+    if not conf["merge"]["max_error"] > 0:
+        bad("merge.max_error", conf["merge"]["max_error"], "> 0 (network pixels)")
+    threshold = conf["model"].get("threshold")
+    if threshold is not None and not 0 <= threshold < 1:
+        bad("model.threshold", threshold, "in [0, 1) (a coarse confidence), or None")
+    size = conf["model"].get("resize_max")
+    if size is not None and (not isinstance(size, int) or size < 32):
+        bad("model.resize_max", size, "an integer >= 32 (long side in pixels), or None")
 
 
 def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, matches: Path,

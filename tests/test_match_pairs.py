@@ -338,3 +338,17 @@ def test_a_script_without_main_guard_runs_once_and_quietly(scene, tmp_path):
     assert "RuntimeWarning" not in log and "found in sys.modules" not in log, log[-3000:]
     bar = [line for line in log.replace("\r", "\n").splitlines() if line.startswith("match pairs")]
     assert bar and "3/3" in bar[-1] and "pair" in bar[-1], bar
+
+
+@pytest.mark.parametrize("override, key", [({"batch_size": 0}, "batch_size"),
+                                           ({"batch_size": -2}, "batch_size"),
+                                           ({"merge": {"cell_size": 0}}, "merge.cell_size"),
+                                           ({"model": {"threshold": 2.0}}, "model.threshold"),
+                                           ({"max_kps": -5}, "max_kps"),
+                                           ({"num_workers": -1}, "num_workers")])
+def test_conf_values_that_mean_nothing_are_refused(scene, tmp_path, override, key):
+    root = scene[0]
+    with pytest.raises(ValueError, match=f"^{key}="):
+        match_pairs.main(merge(small_conf(), override), root / "pairs.txt", root / "images",
+                         tmp_path, weights="random")
+    assert not list(tmp_path.iterdir())  # refused before anything was written
