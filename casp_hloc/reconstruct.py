@@ -31,7 +31,8 @@ Steps (each resumable, every output written atomically):
    ``summary.json``) gives COLMAP's reason per attempt and what to try.
 5. **Summary**: registered images, 3D points, mean track length, mean reprojection
    error, unregistered images, timings, conf -> ``outputs/sfm/summary.json`` (also
-   logged) and a top-down picture of cameras and points ``outputs/sfm/reconstruction.png``.
+   logged), a top-down picture of cameras and points ``outputs/sfm/reconstruction.png`` and
+   a 3D view to open in a browser, ``outputs/sfm/model.html`` (:mod:`casp_hloc.viz_3d`).
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-from . import colmap
+from . import colmap, viz_3d
 from .conf import merge, parse_overrides, to_json
 from .triangulation import import_features_and_matches, move_model
 from .utils import records, viz
@@ -382,6 +383,7 @@ def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
         logger.warning("%d other model(s) were built and not kept: %s", len(models) - 1,
                        [(s["num_reg_images"], s["num_points3D"]) for _, s in models[1:]])
     draw_model(model, job.sfm_dir / "reconstruction.png")
+    viz_3d.main(model, job.sfm_dir / "model.html", title=f"{job.sfm_dir}")
     records.write_record(job.summary_path, summary)
     logger.info("Reconstruction: %d / %d images registered, %d points, mean track length %.2f, "
                 "mean reprojection error %.3f px -> %s", best_stats["num_reg_images"],

@@ -61,6 +61,9 @@ def test_reconstruct_registers_every_view(setup, tmp_path):
     assert acc["max_rotation_error_deg"] < 0.01 and acc["max_center_error"] < 1e-3
     img = cv2.imread(str(out / "reconstruction.png"))
     assert img is not None and img.shape == (800, 800, 3) and (img < 250).any()
+    html = (out / "model.html").read_text()  # the 3D view: every point, every camera
+    data = json.loads(html.split("const D = ", 1)[1].split(";\n", 1)[0])
+    assert len(data["points"]) == s["num_points3D"] and len(data["cameras"]) == len(views)
     # resume: same call returns immediately; other conf refuses
     stamp = (out / "summary.json").stat().st_mtime_ns
     reconstruct.main(d / "images", tmp_path / "out", conf=FAST, camera_model="PINHOLE",
