@@ -85,7 +85,9 @@ def test_outputs_are_hloc_readable(scene):
             total += len(m)
     assert total > 0
     prov = h5.read_provenance(matches)
-    assert prov == h5.read_provenance(feats) and prov["conf"]["model"]["threshold"] == 0.0
+    prov_f = h5.read_provenance(feats)
+    assert prov_f.pop("matches_files") == [matches.name]  # who indexes the features file
+    assert prov == prov_f and prov["conf"]["model"]["threshold"] == 0.0
     assert prov["weights"].startswith("random")
 
 
