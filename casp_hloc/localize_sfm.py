@@ -51,6 +51,7 @@ from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
 from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
                               write_outputs)
+from .utils.pixels import hloc_to_colmap
 from .utils.poses import rotmat_to_qvec
 
 logger = logging.getLogger("casp_hloc")
@@ -92,19 +93,21 @@ def _clusters(model: colmap.SfMModel, image_ids: list[int]) -> list[list[int]]:
 
 
 def correspondences_2d3d(model: colmap.SfMModel, qname: str, db_ids: list[int], matches_file,
-                         ) -> tuple[np.ndarray, np.ndarray, int]:
-    """(query keypoint indices (N,), 3D point ids (N,), total matches) over ``db_ids``; unique
-    (keypoint, point) pairs."""
-    kp_idx, p_ids = [], []
-    num_matches = 0
-    for i in db_ids:
+                         ) -> tuple[np.ndarray, np.ndarray, int, list[list[int]], int]:
+    """``(query keypoint indices (N,), 3D point ids (N,), matches with a 3D point, db
+    positions, all matches)`` over ``db_ids``: unique (keypoint, point) pairs, and for each the
+    positions in ``db_ids`` of the images whose matches gave it (hloc's
+    ``keypoint_index_to_db``)."""
+    by_pair: dict[tuple[int, int], list[int]] = {}
+    num_matches = num_total = 0
+    for pos, i in enumerate(db_ids):
         im = model.images[i]
         try:
             m, _ = h5.get_matches(matches_file, qname, im.name)
         except ValueError:
             logger.debug("No matches for (%s, %s)", qname, im.name)
             continue
-        num_matches += len(m)
+        num_total += len(m)
         if not len(m):
             continue
         if m[:, 1].max() >= len(im.point3D_ids):
@@ -113,19 +116,29 @@ def correspondences_2d3d(model: colmap.SfMModel, qname: str, db_ids: list[int], 
                              "from the features these matches refer to")
         pid = im.point3D_ids[m[:, 1]]
         ok = pid >= 0
-        kp_idx.append(m[ok, 0])
-        p_ids.append(pid[ok])
-    if not kp_idx:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), num_matches
-    pairs = np.unique(np.stack([np.concatenate(kp_idx), np.concatenate(p_ids)], 1), axis=0)
-    return pairs[:, 0], pairs[:, 1], num_matches
+        num_matches += int(ok.sum())
+        for kp, p3d in zip(m[ok, 0].tolist(), pid[ok].tolist()):
+            by_pair.setdefault((kp, p3d), []).append(pos)
+    if not by_pair:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), num_matches, [], num_total
+    keys = sorted(by_pair)
+    pairs = np.array(keys, np.int64).reshape(-1, 2)
+    return pairs[:, 0], pairs[:, 1], num_matches, [by_pair[k] for k in keys], num_total
 
 
 def _pose_from(model, qname, qcam, kpq, db_ids, fm, conf):
-    idx, pids, num_matches = correspondences_2d3d(model, qname, db_ids, fm)
-    log = {"db": [model.images[i].name for i in db_ids], "num_matches": num_matches,
-           "keypoint_idx": idx, "points3D_ids": pids, "PnP_ret": None}
-    status, log["PnP_ret"] = estimate_pose(kpq[idx], model.lookup_xyz(pids), qcam, num_matches,
+    """The pose of one query from ``db_ids``; its log carries hloc's keys (``db`` model image
+    ids, ``keypoints_query`` COLMAP pixels of the 2D-3D correspondences, ``points3D_ids``,
+    ``num_matches`` with a 3D point, ``keypoint_index_to_db``) so that hloc's
+    ``visualization.visualize_loc`` and analysis read it, plus ``db_names``."""
+    idx, pids, num_matches, db_pos, num_total = correspondences_2d3d(model, qname, db_ids, fm)
+    log = {"db": list(db_ids), "db_names": [model.images[i].name for i in db_ids],
+           "num_matches": num_matches, "num_matches_2d2d": num_total, "keypoint_idx": idx,
+           "keypoints_query": hloc_to_colmap(kpq[idx]), "points3D_ids": pids.tolist(),
+           "points3D_xyz": None,
+           "keypoint_index_to_db": (idx.tolist(), list(zip(pids.tolist(), db_pos))),
+           "PnP_ret": None}
+    status, log["PnP_ret"] = estimate_pose(kpq[idx], model.lookup_xyz(pids), qcam, num_total,
                                            conf)
     return status, log
 
@@ -183,8 +196,8 @@ def _localize_query(model: colmap.SfMModel, qname: str, qcam: dict, db_ids: list
                     conf: dict, features: Path) -> dict:
     """The log of one query (its ``status``, the PnP result, per-cluster results with
     covisibility clustering) from its retrieved model images ``db_ids``."""
-    log: dict = {"db": [model.images[i].name for i in db_ids], "PnP_ret": None,
-                 "covisibility_clustering": conf["covisibility_clustering"]}
+    log: dict = {"db": list(db_ids), "db_names": [model.images[i].name for i in db_ids],
+                 "PnP_ret": None, "covisibility_clustering": conf["covisibility_clustering"]}
     if not db_ids:
         status = "no_retrieval"
     elif not h5.has_keypoints(ff, qname):
@@ -192,19 +205,18 @@ def _localize_query(model: colmap.SfMModel, qname: str, qcam: dict, db_ids: list
         log["error"] = f"query has no keypoints in {features}"
     else:
         kpq = h5.read_keypoints(ff, qname)
-        log["keypoints_query"] = kpq
         if conf["covisibility_clustering"]:
             best = None
-            log["clusters"] = []
-            for cluster in _clusters(model, db_ids):
+            log["log_clusters"] = []  # hloc's keys: the clusters' logs, the best one's index
+            for k, cluster in enumerate(_clusters(model, db_ids)):
                 st, lg = _pose_from(model, qname, qcam, kpq, cluster, fm, conf)
-                log["clusters"].append({"status": st, **lg})
+                log["log_clusters"].append({"status": st, **lg})
                 ninl = lg["PnP_ret"]["num_inliers"] if lg["PnP_ret"] else -1
                 if best is None or ninl > best[2]:
-                    best = (st, lg, ninl)
-            status, lg, _ = best
-            log["best_cluster"] = lg["db"]
-            log.update({k: v for k, v in lg.items() if k != "db"})
+                    best = (st, lg, ninl, k)
+            status, lg, _, k = best
+            log["best_cluster"] = k if lg["PnP_ret"] is not None else None
+            log.update({key: v for key, v in lg.items() if key not in ("db", "db_names")})
         else:
             status, lg = _pose_from(model, qname, qcam, kpq, db_ids, fm, conf)
             log.update(lg)

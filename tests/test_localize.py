@@ -275,3 +275,29 @@ def test_hlocs_config_and_an_in_memory_reconstruction(setup, tmp_path):
     with pytest.raises(ValueError, match="estimation.foo"):
         localize_sfm.main(rec, queries, d / "pairs-loc.txt", d / "feats.h5", d / "matches.h5",
                           tmp_path / "p2.txt", config={"estimation": {"foo": 1}})
+
+
+def test_logs_carry_hlocs_keys(setup, tmp_path):
+    """What hloc's visualization.visualize_loc and its analysis read from ``_logs.pkl``: model
+    image ids in ``db``, COLMAP-pixel ``keypoints_query`` of the 2D-3D correspondences, the
+    inlier mask, and per correspondence the 3D point and the database images it came from."""
+    d, views, sfm, queries, gt = setup
+    results = localize_sfm.main(sfm, queries, d / "pairs-loc.txt", d / "feats.h5",
+                                d / "matches.h5", tmp_path / "poses.txt")
+    with open(str(results) + "_logs.pkl", "rb") as f:
+        logs = pickle.load(f)
+    assert {"features", "matches", "retrieval", "loc"} <= set(logs)
+    model = colmap.read_model(sfm)
+    qname = views[QUERIES[0]].name
+    log = logs["loc"][qname]
+    assert all(model.images[i].name == n for i, n in zip(log["db"], log["db_names"]))
+    kp_idxs, kp_to_3d_to_db = log["keypoint_index_to_db"]
+    n = len(log["points3D_ids"])
+    assert n == len(kp_idxs) == len(kp_to_3d_to_db) == len(log["PnP_ret"]["inlier_mask"]) > 50
+    kpq = h5.read_keypoints(d / "feats.h5", qname)
+    np.testing.assert_allclose(log["keypoints_query"], kpq[kp_idxs] + 0.5)
+    for p3d, db_positions in kp_to_3d_to_db:
+        assert db_positions and all(p3d in model.images[log["db"][k]].point3D_ids
+                                    for k in db_positions)
+    assert log["num_matches"] >= n and log["num_matches_2d2d"] >= log["num_matches"]
+    assert "cam_from_world" in log["PnP_ret"] and log["PnP_ret"]["num_inliers"] > 50

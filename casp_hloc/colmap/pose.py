@@ -20,7 +20,8 @@ def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: M
     ``points2D`` (N,2) hloc-convention pixels (+0.5 applied here), ``points3D`` (N,3),
     ``camera`` dict (not modified). Returns None when fewer than 3 correspondences or no
     model is found, else ``{"R", "t"(cam_from_world), "qvec" (wxyz), "num_inliers",
-    "inlier_mask" (N,) bool, "camera" (refined copy)}`` (+ "covariance" (6,6)). The caller
+    "inlier_mask" (N,) bool, "camera" (refined copy), "cam_from_world" (the
+    ``pycolmap.Rigid3d``, as hloc's logs hold it)}`` (+ "covariance" (6,6)). The caller
     applies its own minimum-inlier rule. ``estimate_focal_length``: P4Pf (the camera's focal
     length is only the start; the estimate is in the returned "camera")."""
     p2d = to_colmap(points2D)
@@ -45,7 +46,8 @@ def estimate_absolute_pose(points2D: np.ndarray, points3D: np.ndarray, camera: M
     R, t = pose_from_rigid(ret["cam_from_world"])
     out = {"R": R, "t": t, "qvec": np.asarray(ret["cam_from_world"].rotation.quat)[[3, 0, 1, 2]],
            "num_inliers": int(ret["num_inliers"]),
-           "inlier_mask": np.asarray(ret["inlier_mask"], bool), "camera": camera_to_dict(cam)}
+           "inlier_mask": np.asarray(ret["inlier_mask"], bool), "camera": camera_to_dict(cam),
+           "cam_from_world": ret["cam_from_world"]}
     if return_covariance:
         out["covariance"] = np.asarray(ret["covariance"])
     return out
