@@ -2,7 +2,8 @@
 
 demo.ipynb's order: map (match the database pairs, triangulate from known poses), *then* match
 the queries into the same features file and localize them against the model made before; then
-the query step again with ``overwrite=True``, which must leave the mapping untouched.
+the query step again with ``overwrite=True``, which must leave the mapping untouched. The SfM
+notebook's last step: ``reconstruction.main`` in hloc's argument order on the same matches.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 SCRIPT = r'''
 import json, sys
 from pathlib import Path
-from casp_hloc import colmap, evaluate, localize_sfm, match_pairs, triangulation
+from casp_hloc import colmap, evaluate, localize_sfm, match_pairs, reconstruction, triangulation
 from casp_hloc.conf import merge
 from casp_hloc.utils import h5
 from casp_hloc.utils.poses import rotmat_to_qvec, write_poses
@@ -59,6 +60,11 @@ for overwrite in (False, True):
         "mapping_kept": all(h5.read_keypoints(feats2, n).tobytes() == kp
                             for n, kp in mapping.items()),
         "sfm_matches_kept": sfm_matches.read_bytes() == sfm_bytes})
+# 4. SfM from scratch, hloc's reconstruction.main(sfm_dir, image_dir, pairs, features, matches)
+rec = reconstruction.main(out / "sfm_scratch", images, sfm_pairs, feats, sfm_matches,
+                          image_list=db, conf={"num_threads": 1})
+report["scratch"] = {"registered": sum(im.has_pose for im in rec.images.values()),
+                     "points": rec.num_points3D()}
 print("REPORT " + json.dumps(report), flush=True)
 '''
 
@@ -86,3 +92,4 @@ def test_demo_flow_map_then_queries_as_a_plain_script(shared_dir, tmp_path):
         assert run["num_localized"] == 2, run
         for rot, trans in run["errors"].values():
             assert rot < 1.0 and trans < 0.05, run  # the issue's bar: 5 cm / 1 deg
+    assert report["scratch"]["registered"] >= 8 and report["scratch"]["points"] > 1000, report
