@@ -51,7 +51,26 @@ def scene_data(model, poses: dict | None = None, max_points: int = MAX_POINTS,
         intr = m.cameras[cam] if cam is not None else next(iter(m.cameras.values()), None)
         cameras.append(_camera(name, qvec_to_rotmat(qvec), np.asarray(t, float), intr, True))
     return {"points": np.round(np.concatenate([xyz, rgb], 1), 4).tolist(), "cameras": cameras,
-            "num_points_model": int(len(m.xyz))}
+            "num_points_model": int(len(m.xyz)), "view": _initial_view(xyz, cameras)}
+
+
+def _initial_view(xyz: np.ndarray, cameras: list[dict]) -> dict:
+    """Where the page first looks from: behind the cameras, along their mean viewing direction,
+    far enough to hold the points' bulk and every camera."""
+    centers = np.array([c["center"] for c in cameras]).reshape(-1, 3)
+    bulk = xyz if len(xyz) else centers
+    ctr = np.median(bulk, 0) if len(bulk) else np.zeros(3)
+    spread = float(np.percentile(np.linalg.norm(bulk - ctr, axis=1), 90)) if len(bulk) else 1.0
+    if cameras:  # the mean camera orientation (nearest rotation), as world -> view
+        mean = np.mean([np.asarray(c["R"]).T for c in cameras], 0)
+        u, _, vt = np.linalg.svd(mean)
+        rot = u @ vt if np.linalg.det(u @ vt) > 0 else u @ np.diag([1, 1, -1]) @ vt
+        reach = float(np.max(np.linalg.norm(centers - ctr, axis=1)))
+    else:
+        rot, reach = np.eye(3), 0.0
+    radius = max(spread, 1e-6)
+    return {"center": ctr.tolist(), "rotation": np.round(rot, 6).tolist(), "radius": radius,
+            "dist": 1.2 * reach + 2.5 * radius, "frustum": 0.1 * max(radius, reach)}
 
 
 def _camera(name: str, R: np.ndarray, t: np.ndarray, intr: dict | None, query: bool) -> dict:
@@ -91,20 +110,20 @@ double-click: reset; grey: database cameras, red: queries</div><canvas id="c"></
 const D = __DATA__;
 const cv = document.getElementById("c"), g = cv.getContext("2d");
 const P = D.points, C = D.cameras;
-// scene centre and size: medians and the spread of the points (cameras when there are none)
-const src = P.length ? P : C.map(c => c.center);
-const med = k => { const v = src.map(p => p[k]).sort((a, b) => a - b); return v[v.length >> 1] || 0; };
-const ctr = [med(0), med(1), med(2)];
-let rad = 0; for (const p of src) rad += Math.hypot(p[0]-ctr[0], p[1]-ctr[1], p[2]-ctr[2]);
-rad = (rad / Math.max(src.length, 1)) || 1;
-let yaw, pitch, dist, pan;
-function reset() { yaw = 0.6; pitch = -0.5; dist = 4 * rad; pan = [0, 0]; draw(); }
-function view(p) {  // world -> view (x right, y down, z forward; COLMAP's y-down world)
+// the first view (computed with the data): behind the cameras, along their mean direction
+const V = D.view, ctr = V.center, rad = V.radius;
+let M, dist, pan;  // M: world -> view rotation (x right, y down, z forward, as a camera)
+function reset() { M = V.rotation.map(r => r.slice()); dist = V.dist; pan = [0, 0]; draw(); }
+function turn(ax, ay) {  // rotate the view about its own y (ay) and x (ax) axes
+  const c = Math.cos(ay), s = Math.sin(ay), d = Math.cos(ax), e = Math.sin(ax);
+  const Ry = [[c, 0, s], [0, 1, 0], [-s, 0, c]], Rx = [[1, 0, 0], [0, d, -e], [0, e, d]];
+  const mul = (A, B) => A.map(r => [0, 1, 2].map(j => r[0]*B[0][j] + r[1]*B[1][j] + r[2]*B[2][j]));
+  M = mul(mul(Rx, Ry), M);
+}
+function view(p) {
   const x = p[0]-ctr[0], y = p[1]-ctr[1], z = p[2]-ctr[2];
-  const cy = Math.cos(yaw), sy = Math.sin(yaw), cp = Math.cos(pitch), sp = Math.sin(pitch);
-  const x1 = cy*x - sy*z, z1 = sy*x + cy*z;
-  const y2 = cp*y - sp*z1, z2 = sp*y + cp*z1;
-  return [x1 + pan[0], y2 + pan[1], z2 + dist];
+  return [M[0][0]*x + M[0][1]*y + M[0][2]*z + pan[0], M[1][0]*x + M[1][1]*y + M[1][2]*z + pan[1],
+          M[2][0]*x + M[2][1]*y + M[2][2]*z + dist];
 }
 function draw() {
   cv.width = innerWidth; cv.height = innerHeight;
@@ -112,7 +131,7 @@ function draw() {
   g.fillStyle = "#111"; g.fillRect(0, 0, W, H);
   const img = g.getImageData(0, 0, W, H), px = img.data, depth = new Float32Array(W * H).fill(1e30);
   for (const p of P) {
-    const v = view(p); if (v[2] <= 1e-6 * rad) continue;
+    const v = view(p); if (v[2] <= 1e-3 * rad) continue;
     const u = Math.round(W / 2 + F * v[0] / v[2]), w = Math.round(H / 2 + F * v[1] / v[2]);
     for (let dy = 0; dy < 2; dy++) for (let dx = 0; dx < 2; dx++) {
       const a = u + dx, b = w + dy; if (a < 0 || b < 0 || a >= W || b >= H) continue;
@@ -121,14 +140,14 @@ function draw() {
     }
   }
   g.putImageData(img, 0, 0);
-  const s = 0.08 * rad;
+  const s = V.frustum;
   for (const c of C) {  // a frustum: the centre and the image corners at depth s
     const corners = [[0,0],[c.w,0],[c.w,c.h],[0,c.h]].map(([x, y]) => {
       const d = [(x - c.w/2) / c.f * s, (y - c.h/2) / c.f * s, s];
       return [0,1,2].map(k => c.center[k] + c.R[k][0]*d[0] + c.R[k][1]*d[1] + c.R[k][2]*d[2]);
     });
     const q = [c.center, ...corners].map(view);
-    if (q.some(v => v[2] <= 1e-6 * rad)) continue;
+    if (q.some(v => v[2] <= 1e-3 * rad)) continue;
     const s2 = q.map(v => [W / 2 + F * v[0] / v[2], H / 2 + F * v[1] / v[2]]);
     g.strokeStyle = c.query ? "#ff3030" : "#b0b0b0"; g.lineWidth = c.query ? 2 : 1;
     g.beginPath();
@@ -144,7 +163,7 @@ addEventListener("mousemove", e => {
   if (!drag) return;
   const dx = e.clientX - drag.x, dy = e.clientY - drag.y; drag.x = e.clientX; drag.y = e.clientY;
   if (drag.pan) { pan[0] += dx * dist / 900; pan[1] += dy * dist / 900; }
-  else { yaw -= dx * 0.01; pitch = Math.max(-1.55, Math.min(1.55, pitch + dy * 0.01)); }
+  else { turn(-dy * 0.01, dx * 0.01); }
   draw();
 });
 cv.addEventListener("contextmenu", e => e.preventDefault());
