@@ -11,8 +11,9 @@ Steps (each resumable, every output written atomically):
    each image is paired with its next ``pairs.window`` images and with the images
    2^k positions ahead (2^k > window), so about ``n * (window + log2 n)`` pairs instead
    of ``n^2 / 2``. It suits captures whose file names follow the capture order (videos,
-   walks, turntables); for unordered internet collections give retrieval pairs via
-   ``--pairs``.
+   walks, turntables); for unordered collections set ``pairs.retrieval=K`` (each image's K
+   most similar images by :mod:`casp_hloc.extract_global` descriptors, no download:
+   ``pairs-retrieval.txt``) or give retrieval pairs via ``--pairs``.
 2. **Matching** with ``casp_hloc.match_pairs`` (preset ``conf["matcher"]``) into
    ``outputs/`` — skipped when ``--features`` and ``--matches`` are given (e.g. ground
    truth, or files made elsewhere; pairs absent from them are skipped with a warning).
@@ -60,7 +61,11 @@ logger = logging.getLogger("casp_hloc")
 confs = {
     "casp_sfm": {
         "matcher": "casp_sfm",  # preset name of casp_hloc.match_pairs, or a full match_pairs conf
-        "pairs": {"exhaustive_max_images": 50, "window": 10},
+        # pairs when none are given: all pairs up to exhaustive_max_images; beyond, the
+        # sequential window + logarithmic links (name order = capture order), or with
+        # "retrieval": k the top-k retrieval pairs of every image (casp_hloc.extract_global's
+        # descriptors, no download; for unordered collections)
+        "pairs": {"exhaustive_max_images": 50, "window": 10, "retrieval": None},
         "min_match_score": None,
         # COLMAP RANSAC (E / F / H) on the imported matches; max_error in pixels of the
         # original images (COLMAP's and hloc's 4 px, meant for ~1000-1600 px photos)
@@ -274,12 +279,34 @@ def _pairs(job: _Job, pairs: Path | None, precomputed: bool, listed: bool
         logger.info("%d of the %d pairs of %s have an image outside the image list: skipped.",
                     len(pair_list) - len(kept), len(pair_list), pairs)
         return kept, write_pairs(job.outputs / "pairs-sfm.txt", kept), False
-    pair_list = pairs_for_images(job.names, **job.conf["pairs"])
+    conf = job.conf["pairs"]
+    exhaustive = len(job.names) <= conf["exhaustive_max_images"]
+    if not exhaustive and conf["retrieval"]:
+        pair_list = _retrieval_pairs(job, int(conf["retrieval"]))
+        how = f"top {int(conf['retrieval'])} retrieval pairs per image"
+    else:
+        pair_list = pairs_for_images(job.names, conf["exhaustive_max_images"], conf["window"])
+        how = "exhaustive" if exhaustive else "sequential window + logarithmic links"
     pairs_path = write_pairs(job.outputs / "pairs-sfm.txt", pair_list)
-    logger.info("%d pairs for %d images (%s).", len(pair_list), len(job.names),
-                "exhaustive" if len(job.names) <= job.conf["pairs"]["exhaustive_max_images"]
-                else "sequential window + logarithmic links")
+    logger.info("%d pairs for %d images (%s).", len(pair_list), len(job.names), how)
     return pair_list, pairs_path, precomputed
+
+
+def _retrieval_pairs(job: _Job, k: int) -> list[tuple[str, str]]:
+    """Each image's ``k`` most similar images (global descriptors of
+    :mod:`casp_hloc.extract_global` in ``outputs``), as unordered pairs, first occurrence kept."""
+    from . import extract_global, pairs_from_retrieval  # lazily: pulls in torch and the model
+    if k < 1:
+        raise ValueError(f"pairs.retrieval must be >= 1 (top-k), got {k}")
+    descriptors = extract_global.main({}, job.images, export_dir=job.outputs,
+                                      image_list=job.names, overwrite=job.overwrite)
+    ranked = pairs_from_retrieval.main(descriptors, job.outputs / "pairs-retrieval.txt", k)
+    seen, pairs = set(), []
+    for a, b in parse_pairs(ranked):
+        if frozenset((a, b)) not in seen:
+            seen.add(frozenset((a, b)))
+            pairs.append((a, b))
+    return pairs
 
 
 def _match(job: _Job, pairs_path: Path, weights: str | None) -> tuple[Path, Path]:

@@ -253,3 +253,19 @@ def test_reconstruct_with_shipped_weights(setup, tmp_path):
                            camera_model="PINHOLE", camera_params=params)
     s = json.loads((out / "summary.json").read_text())
     assert s["num_reg_images"] == len(views)
+
+
+def test_retrieval_pairs_for_a_larger_folder(setup, tmp_path):
+    """Beyond exhaustive_max_images, pairs.retrieval=k matches each image's k most similar
+    images (casp_hloc.extract_global descriptors) instead of the sequential scheme."""
+    d, views, tracks, params = setup
+    conf = {**FAST, "pairs": {"exhaustive_max_images": 3, "retrieval": 2}}
+    out = reconstruct.main(d / "images", tmp_path / "o", conf=conf, camera_model="PINHOLE",
+                           camera_params=params, features=d / "feats.h5", matches=d / "matches.h5")
+    pairs = parse_pairs(tmp_path / "o" / "pairs-sfm.txt")
+    assert len({frozenset(p) for p in pairs}) == len(pairs) <= 2 * len(views) < 15
+    ranked = (tmp_path / "o" / "pairs-retrieval.txt").read_text().split("\n")[:-1]
+    assert len(ranked) == 2 * len(views)  # every image's top 2
+    assert {frozenset(r.split()) for r in ranked} == {frozenset(p) for p in pairs}
+    assert (tmp_path / "o" / "global-feats-casp_gem.h5").exists()
+    assert colmap.model_stats(out)["num_reg_images"] == len(views)
