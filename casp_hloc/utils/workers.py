@@ -4,7 +4,7 @@ Workers decode and resize images (numpy + OpenCV) while the main process runs th
 are forked from one fork server (:func:`worker_context`), run one thread each
 (:func:`casp_hloc.utils.cpu.worker_init`) and end when the process that started them dies, also
 by SIGKILL (:func:`die_with_parent`). They never run the caller's main module
-(:func:`iterate`): a plain script without ``if __name__ == "__main__":`` works, and
+(:func:`iterate`): a plain script without a main guard works, and
 ``python -m casp_hloc.<step>`` prints no runpy warnings.
 """
 from __future__ import annotations
