@@ -50,6 +50,7 @@ from typing import Iterator
 
 from . import colmap, viz_3d
 from .conf import merge, parse_overrides, to_json
+from .sfm_pairs import pairs_for_images, retrieval_pairs
 from .triangulation import import_features_and_matches, move_model
 from .utils import records, viz
 from .utils.image import list_images
@@ -119,24 +120,6 @@ confs["casp_sfm_fixed_intrinsics"] = merge(confs["casp_sfm"], {"mapper": {
 
 class ReconstructionError(RuntimeError):
     """No model could be built (the reason is in the message and in summary.json)."""
-
-
-def pairs_for_images(names: list[str], exhaustive_max_images: int = 50, window: int = 10
-                     ) -> list[tuple[str, str]]:
-    """Exhaustive pairs for small sets, sequential window + logarithmic links otherwise
-    (see the module docstring). Names keep their given order."""
-    n = len(names)
-    if n <= exhaustive_max_images:
-        return [(names[i], names[j]) for i in range(n) for j in range(i + 1, n)]
-    if window < 1:
-        raise ValueError(f"pairs.window must be >= 1, got {window}")
-    offsets = list(range(1, window + 1))
-    k = 1
-    while 2 ** k < n:
-        if 2 ** k > window:
-            offsets.append(2 ** k)
-        k += 1
-    return [(names[i], names[i + d]) for i in range(n) for d in offsets if i + d < n]
 
 
 # ----------------------------------------------------------------------------- picture
@@ -282,7 +265,8 @@ def _pairs(job: _Job, pairs: Path | None, precomputed: bool, listed: bool
     conf = job.conf["pairs"]
     exhaustive = len(job.names) <= conf["exhaustive_max_images"]
     if not exhaustive and conf["retrieval"]:
-        pair_list = _retrieval_pairs(job, int(conf["retrieval"]))
+        pair_list = retrieval_pairs(job.images, job.names, job.outputs, int(conf["retrieval"]),
+                                    job.overwrite)
         how = f"top {int(conf['retrieval'])} retrieval pairs per image"
     else:
         pair_list = pairs_for_images(job.names, conf["exhaustive_max_images"], conf["window"])
@@ -290,23 +274,6 @@ def _pairs(job: _Job, pairs: Path | None, precomputed: bool, listed: bool
     pairs_path = write_pairs(job.outputs / "pairs-sfm.txt", pair_list)
     logger.info("%d pairs for %d images (%s).", len(pair_list), len(job.names), how)
     return pair_list, pairs_path, precomputed
-
-
-def _retrieval_pairs(job: _Job, k: int) -> list[tuple[str, str]]:
-    """Each image's ``k`` most similar images (global descriptors of
-    :mod:`casp_hloc.extract_global` in ``outputs``), as unordered pairs, first occurrence kept."""
-    from . import extract_global, pairs_from_retrieval  # lazily: pulls in torch and the model
-    if k < 1:
-        raise ValueError(f"pairs.retrieval must be >= 1 (top-k), got {k}")
-    descriptors = extract_global.main({}, job.images, export_dir=job.outputs,
-                                      image_list=job.names, overwrite=job.overwrite)
-    ranked = pairs_from_retrieval.main(descriptors, job.outputs / "pairs-retrieval.txt", k)
-    seen, pairs = set(), []
-    for a, b in parse_pairs(ranked):
-        if frozenset((a, b)) not in seen:
-            seen.add(frozenset((a, b)))
-            pairs.append((a, b))
-    return pairs
 
 
 def _match(job: _Job, pairs_path: Path, weights: str | None) -> tuple[Path, Path]:

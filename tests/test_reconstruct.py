@@ -29,18 +29,6 @@ def setup(tmp_path_factory):
     return d, views, tracks, params
 
 
-def test_pairs_strategy():
-    names = [f"{i:03d}.jpg" for i in range(100)]
-    small = reconstruct.pairs_for_images(names[:10])
-    assert len(small) == 45
-    big = reconstruct.pairs_for_images(names, exhaustive_max_images=50, window=5)
-    assert len(set(big)) == len(big) and all(a < b for a, b in big)
-    # window neighbours + power-of-two links (8, 16, 32, 64) for every image that has them
-    expected = sum(100 - k for k in (1, 2, 3, 4, 5, 8, 16, 32, 64))
-    assert len(big) == expected
-    assert ("000.jpg", "064.jpg") in big and ("000.jpg", "006.jpg") not in big
-
-
 def _gt_poses(views):
     return {v.name: (v.R, v.t) for v in views}
 
