@@ -9,7 +9,8 @@ Steps: a database mirroring the reference model's ids; keypoints from the featur
 epipolar filter, threshold ``max_epipolar_error`` px of the original images, converted to
 the normalised plane per camera with its focal length; or COLMAP RANSAC; or none); then
 COLMAP's ``triangulate_points`` with the reference poses (and intrinsics) fixed. The model
-is written into ``sfm_dir`` together with ``triangulation.json`` (conf, inputs, stats).
+is written into ``sfm_dir`` together with ``triangulation.json`` (conf, inputs, stats) and a
+3D view to open in a browser, ``sfm_dir/model.html`` (:mod:`casp_hloc.viz_3d`).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
-from . import colmap
+from . import colmap, viz_3d
 from .conf import merge, parse_overrides, to_json
 from .utils import h5, io, records
 from .utils.parsers import parse_pairs, write_pairs
@@ -273,6 +274,8 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     record = sfm_dir / "triangulation.json"
     if _check_resume(record, conf, inputs, overwrite) is not None:
         logger.info("Triangulation already done in %s (same conf); skipping.", sfm_dir)
+        if not (sfm_dir / "model.html").exists():
+            viz_3d.main(sfm_dir, sfm_dir / "model.html")
         return colmap.Reconstruction(sfm_dir)
     logger.info("Triangulation conf: %s", to_json(conf))
     colmap.check_version()
@@ -287,6 +290,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
                   "time_s": time.perf_counter() - t0})
     _log_stats(sfm_dir, stats)
     records.write_record(record, {"conf": records.jsonable(conf), "inputs": inputs, "stats": stats})
+    viz_3d.main(sfm_dir, sfm_dir / "model.html")
     return colmap.Reconstruction(sfm_dir)
 
 

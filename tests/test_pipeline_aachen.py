@@ -29,7 +29,7 @@ from casp_hloc.utils.poses import read_poses
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = ["check_dataset", "covisibility_pairs", "match_database", "triangulation",
-         "match_queries", "localization", "evaluate"]
+         "match_queries", "localization", "view", "evaluate"]
 FAST = {"matcher": {"num_workers": 0, "model": {"threshold": 0.0}}}  # random weights: keep matches
 
 
@@ -178,10 +178,13 @@ def test_random_weights_end_to_end_then_resume(dataset, tmp_path):
     results = pipeline.main(**kwargs)
     paths = pipeline.output_paths(outputs, conf, 1, pairs)
     for key in ("sfm_pairs", "features", "sfm_matches", "query_features", "loc_matches", "results",
-                "eval", "timings", "record"):
+                "eval", "timings", "record", "view"):
         assert paths[key].exists(), key
     assert (paths["sfm"] / "images.bin").exists()
-    read_poses(results)  # parses (garbage matches may localize nothing)
+    poses = read_poses(results)  # parses (garbage matches may localize nothing)
+    page = paths["view"].read_text()  # the 3D view holds every query of the submission
+    assert poses and all(json.dumps(name) in page for name in poses)
+    assert (paths["sfm"] / "model.html").exists()  # triangulation's own view
     ev = json.loads(paths["eval"].read_text())
     assert set(ev) == {"thresholds", "day", "night"}
     assert all(len(ev[g]) == 3 and all(0.0 <= r <= 1.0 for r in ev[g]) for g in ("day", "night"))

@@ -89,8 +89,12 @@ def test_resume_and_conf_change(setup, tmp_path):
     args = (tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5", d / "matches.h5")
     triangulation.main(*args, conf=FAST)
     stamp = (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns
-    triangulation.main(*args, conf=FAST)  # same conf: nothing redone
+    view = tmp_path / "sfm" / "model.html"  # the 3D view, written with the model
+    assert str(len(views)) + " cameras" in view.read_text()
+    view.unlink()
+    triangulation.main(*args, conf=FAST)  # same conf: nothing redone but a missing view
     assert (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns == stamp
+    assert view.exists()
     with pytest.raises(ValueError, match="overwrite"):
         triangulation.main(*args, conf=FAST, max_epipolar_error=2.0)
     triangulation.main(*args, conf=FAST, max_epipolar_error=2.0, overwrite=True)
@@ -110,6 +114,7 @@ def test_no_matches_gives_empty_model(setup, tmp_path):
                              conf=FAST)
     rec = json.loads((out / "triangulation.json").read_text())
     assert rec["stats"]["num_points3D"] == 0 and rec["stats"]["num_reg_images"] == len(views)
+    assert "0 points" in (out / "model.html").read_text()  # an empty model still has its view
 
 
 def test_bad_inputs_are_named(setup, tmp_path):

@@ -27,7 +27,9 @@ with the same conf; another conf refuses unless --overwrite):
    cannot be localized gets localize_sfm's fallback pose (counted and named in the log and
    the summary; ``localization.fallback=False`` turns it off). An empty query list (e.g. a
    day-only custom dataset) is skipped, with a warning;
-7. ``evaluate`` (only when ground truth is available, i.e. on the embedded mini dataset):
+7. ``view``: the triangulated model, its cameras and the localized queries as one HTML page
+   to open in a browser -> ``localized.html`` (:mod:`casp_hloc.viz_3d`);
+8. ``evaluate`` (only when ground truth is available, i.e. on the embedded mini dataset):
    recall at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg) for each condition that has
    queries (day, night) -> ``eval.json``.
 
@@ -42,7 +44,8 @@ import logging
 from pathlib import Path
 from typing import Mapping
 
-from .. import localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses, triangulation
+from .. import (localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses, triangulation,
+               viz_3d)
 from ..conf import merge
 from ..datasets import aachen as aachen_ds, mini_aachen
 from ..utils.parsers import parse_image_list, parse_pairs, write_pairs
@@ -100,6 +103,7 @@ def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
         "query_features": outputs / f"feats_{out}_query.h5",
         "loc_matches": outputs / f"{out}_{Path(query_pairs).stem}.h5",
         "results": outputs / f"Aachen-v1.1_casp_hloc_{tag}_{loc_tag}.txt",
+        "view": outputs / "localized.html",
         "eval": outputs / "eval.json",
         "timings": outputs / "timings.json",
         "record": outputs / "pipeline.json",
@@ -228,6 +232,8 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
                           features=paths["query_features"], matches=paths["loc_matches"],
                           results=paths["results"], conf=conf["localization"],
                           overwrite=overwrite)
+    with timer.step("view"):
+        viz_3d.main(paths["sfm"], paths["view"], poses=paths["results"])
     return finish(timer, paths["results"], "Aachen Day-Night v1.1", "aachen", dataset, manifest, paths["eval"])
 
 
