@@ -58,6 +58,28 @@ def test_read_hloc_written_features(tmp_path):
     assert h5.read_scores(path, "a/1.jpg").tolist() == [3.0]
 
 
+@pytest.mark.parametrize("data", [np.zeros((2, 5), np.float32), np.zeros(10, np.float32),
+                                  np.zeros((5, 2, 1), np.float32), np.array([[b"a", b"b"]])])
+def test_keypoints_of_another_layout_are_refused(tmp_path, data):
+    """#24 item 5: (2, K) keypoints of another tool were reshaped into garbage points."""
+    path = tmp_path / "other.h5"
+    with h5py.File(path, "w") as f:
+        f.create_dataset("a.jpg/keypoints", data=data)
+    for read in (h5.read_keypoints, h5.num_keypoints):
+        with pytest.raises(ValueError, match=r"other.h5: keypoints of image 'a.jpg' have shape"):
+            read(path, "a.jpg")
+    with pytest.raises(ValueError, match="other.h5"):
+        h5.find_features([path], {"a.jpg"})
+
+
+def test_a_fifo_is_not_opened_as_h5(tmp_path):
+    import os
+
+    os.mkfifo(tmp_path / "f.h5")
+    with pytest.raises(ValueError, match="not a regular file.*f.h5"):
+        h5.read_keypoints(tmp_path / "f.h5", "a.jpg")
+
+
 def test_matches_round_trip_reversed_and_layout(tmp_path):
     path = tmp_path / "m.h5"
     m0 = np.array([2, -1, 0, -1, 1], np.int64)

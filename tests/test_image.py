@@ -53,3 +53,14 @@ def test_scaling_matrix_is_the_resize_rule(sx, sy):
                                atol=1e-12)
     k = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     np.testing.assert_array_equal((pixels.colmap_to_hloc_matrix() @ k)[:2, 2], [319.5, 239.5])
+
+
+def test_a_fifo_is_refused_as_an_image(tmp_path):
+    """#24 item 11: a FIFO named like an image blocked the decoder forever."""
+    import os
+
+    from casp_hloc.utils.image import read_image
+
+    os.mkfifo(tmp_path / "a.jpg")
+    with pytest.raises(ValueError, match="not a regular file.*a.jpg"):
+        read_image(tmp_path / "a.jpg")

@@ -70,3 +70,28 @@ def test_parse_image_lists_glob_of_day_and_night(tmp_path):
     (tmp_path / "x_time_queries_with_intrinsics.txt").write_text("query/day/a.jpg PINHOLE 64 48 50 50 32 24\n")
     with pytest.raises(ValueError, match="query/day/a.jpg is listed in both"):
         parse_image_lists(tmp_path / "*_time_queries_with_intrinsics.txt")
+
+
+def test_one_spelling_per_image_name(tmp_path):
+    """#24 item 4: ``./0390.jpg`` and ``0390.jpg`` wrote one h5 group for two logged images."""
+    path = tmp_path / "pairs.txt"
+    path.write_text("./0390.jpg db//1.jpg\n0390.jpg db/1.jpg\nq/./a.jpg db/x/../2.jpg\n")
+    assert parse_pairs(path) == [("0390.jpg", "db/1.jpg"), ("q/a.jpg", "db/2.jpg")]
+    assert parse_retrieval(path) == {"0390.jpg": ["db/1.jpg"], "q/a.jpg": ["db/2.jpg"]}
+    lst = tmp_path / "list.txt"
+    lst.write_text("./q/a.jpg SIMPLE_RADIAL 10 10 5 5 5 0\n")
+    assert parse_image_list(lst)[0][0] == "q/a.jpg"
+    for bad in ("../outside.jpg a.jpg", "a.jpg /etc/passwd", "x/../../y.jpg a.jpg"):
+        path.write_text("a.jpg b.jpg\n" + bad + "\n")
+        with pytest.raises(ValueError, match=r"pairs.txt:2: image name .* is not a path inside"):
+            parse_pairs(path)
+
+
+def test_a_fifo_is_refused_not_read(tmp_path):
+    """#24 item 11: a FIFO as a pairs file hung forever."""
+    import os
+
+    fifo = tmp_path / "pairs.txt"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="not a regular file"):
+        parse_pairs(fifo)

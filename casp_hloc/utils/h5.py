@@ -27,6 +27,8 @@ from typing import Iterable, Iterator, Mapping, Sequence
 import h5py
 import numpy as np
 
+from . import io
+
 KEYPOINTS = "keypoints"
 SCORES = "scores"
 IMAGE_SIZE = "image_size"
@@ -50,6 +52,7 @@ def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
     path = Path(path_or_file)
     if mode == "r" and not path.exists():
         raise FileNotFoundError(f"h5 file does not exist: {path}")
+    io.check_regular(path, "h5 file")
     try:
         handle = h5py.File(str(path), mode, libver="latest")
     except OSError as err:
@@ -217,8 +220,18 @@ def num_keypoints(path, name: str) -> int | None:
         obj = hfile.get(name)
         if not isinstance(obj, h5py.Group) or KEYPOINTS not in obj:
             return None
-        shape = obj[KEYPOINTS].shape
-    return int(np.prod(shape) // 2)
+        _check_keypoints_shape(obj[KEYPOINTS], hfile, name)
+        return int(obj[KEYPOINTS].shape[0])
+
+
+def _check_keypoints_shape(dataset: h5py.Dataset, hfile, name: str) -> None:
+    """hloc stores keypoints as (K, 2) x, y rows; anything else (e.g. (2, K) of another tool)
+    is refused, never reshaped into other points."""
+    shape, dtype = dataset.shape, dataset.dtype
+    if len(shape) != 2 or shape[1] != 2 or dtype.kind not in "fiu":
+        raise ValueError(f"{_file_name(hfile)}: keypoints of image {name!r} have shape "
+                         f"{tuple(shape)} and dtype {dtype}; hloc's layout is (K, 2) numbers "
+                         "(x, y per row)")
 
 
 def read_keypoints(path, name: str) -> np.ndarray:
@@ -227,9 +240,8 @@ def read_keypoints(path, name: str) -> np.ndarray:
         obj = hfile.get(name)
         if not isinstance(obj, h5py.Group) or KEYPOINTS not in obj:
             raise KeyError(f"No keypoints for image {name!r} in {_file_name(hfile)}")
+        _check_keypoints_shape(obj[KEYPOINTS], hfile, name)
         kpts = obj[KEYPOINTS][()]
-    if kpts.ndim != 2 or kpts.shape[1] != 2:
-        kpts = kpts.reshape(-1, 2)
     return kpts.astype(np.float32, copy=False)
 
 

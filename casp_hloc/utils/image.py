@@ -40,6 +40,7 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"Image does not exist: {path}")
+    io.check_regular(path, "image")
     data = np.fromfile(str(path), np.uint8)
     if data[:3].tobytes() == _JPEG_SOI and not jpeg_is_complete(data.tobytes()):
         raise ValueError(f"Cannot read image (truncated JPEG: the end-of-image marker is "

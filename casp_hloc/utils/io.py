@@ -17,6 +17,7 @@ import json
 import logging
 import os
 import shutil
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
@@ -138,8 +139,9 @@ def atomic_path(final: str | Path, tag: str = "") -> Iterator[Path]:
 def commit(journal: str | Path, moves: Sequence[tuple[Path, Path]]) -> None:
     """Replace each final path of ``moves`` by its finished (fsync-ed) temporary file, as one
     step: the journal lists them durably first, so a kill during the renames leaves a journal
-    that :func:`finish_commit` completes."""
-    write_json(journal, [[str(tmp), str(final)] for tmp, final in moves])
+    that :func:`finish_commit` completes. The journal holds absolute paths, so that a
+    completion from another working directory moves the same files."""
+    write_json(journal, [[os.path.abspath(tmp), os.path.abspath(final)] for tmp, final in moves])
     finish_commit(journal)
 
 
@@ -153,9 +155,11 @@ def finish_commit(journal: str | Path) -> None:
             journal.unlink()
         return
     valid = isinstance(entries, list) and all(
-        isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) for x in e) for e in entries)
-    if not valid:
-        logger.warning("Ignoring the malformed commit journal %s", journal)
+        isinstance(e, list) and len(e) == 2 and all(isinstance(x, str) and os.path.isabs(x)
+                                                    for x in e) for e in entries)
+    if not valid:  # relative entries (older journals) could name another folder's files
+        logger.warning("Ignoring the malformed commit journal %s (entries must be pairs of "
+                       "absolute paths)", journal)
         journal.unlink()
         return
     for tmp, final in entries:
@@ -167,10 +171,22 @@ def finish_commit(journal: str | Path) -> None:
 
 def require_paths(named: Iterable[tuple[str | Path, str]]) -> None:
     """Raise ``FileNotFoundError("The <what> does not exist: <path>")`` for the first missing
-    ``(path, what)``."""
+    ``(path, what)``, ValueError for one that is neither a folder nor a regular file."""
     for p, what in named:
         if not Path(p).exists():
             raise FileNotFoundError(f"The {what} does not exist: {p}")
+        if not Path(p).is_dir():
+            check_regular(p, what)
+
+
+def check_regular(path: str | Path, what: str = "input") -> None:
+    """Refuse an existing ``path`` that is not a regular file (a FIFO, socket or device would
+    block a reader forever or feed it endless bytes); a missing path is the caller's case."""
+    if not os.path.exists(path):
+        return
+    mode = os.stat(path).st_mode
+    if not stat.S_ISREG(mode) and not stat.S_ISDIR(mode):
+        raise ValueError(f"The {what} is not a regular file (a FIFO, socket or device?): {path}")
 
 
 def free_bytes(directory: str | Path) -> int:

@@ -7,6 +7,7 @@ parameters are passed through in COLMAP's own order and convention).
 from __future__ import annotations
 
 import logging
+import posixpath
 from collections import OrderedDict
 from pathlib import Path
 
@@ -23,6 +24,7 @@ def _read_lines(path) -> list[str]:
         raise FileNotFoundError(f"File does not exist: {path}")
     if path.is_dir():
         raise IsADirectoryError(f"Expected a text file, got a directory: {path}")
+    io.check_regular(path, "text file")
     try:
         # utf-8-sig: a byte-order mark at the start (some editors write one) is not a name
         return path.read_text(encoding="utf-8-sig").splitlines()
@@ -42,7 +44,20 @@ def _pair_lines(path):
                 f"{path}:{lineno}: expected 'name0 name1' (2 names separated by whitespace), got "
                 f"{len(tokens)} fields: {text!r} (image names may not contain spaces)"
             )
-        yield lineno, tokens[0], tokens[1]
+        yield lineno, image_name(tokens[0], path, lineno), image_name(tokens[1], path, lineno)
+
+
+def image_name(name: str, path=None, lineno: int | None = None) -> str:
+    """The one spelling of an image name: a POSIX path relative to the image root, normalised
+    (``./a.jpg`` and ``a//b.jpg`` are ``a.jpg`` and ``a/b.jpg``), so that every spelling of one
+    image forms the same h5 key. Absolute names and names that leave the root (``..``) are
+    refused, naming ``path:lineno`` when given."""
+    norm = posixpath.normpath(name)
+    if norm.startswith("/") or norm == ".." or norm.startswith("../") or norm == ".":
+        where = f"{path}:{lineno}: " if path is not None else ""
+        raise ValueError(f"{where}image name {name!r} is not a path inside the image folder "
+                         "(absolute, or leaves it with '..')")
+    return norm
 
 
 def parse_pairs(path, allow_empty: bool = False) -> list[tuple[str, str]]:
@@ -104,6 +119,7 @@ def parse_image_list(path, with_intrinsics: bool = True, allow_empty: bool = Fal
         if not text or text.startswith("#"):
             continue
         tokens = text.split()
+        tokens[0] = image_name(tokens[0], path, lineno)
         if not with_intrinsics:
             images.append(tokens[0])
             continue
