@@ -22,7 +22,7 @@ import numpy as np
 
 from . import colmap
 from .conf import merge
-from .utils import io, records
+from .utils import h5, io, records
 from .utils.cli import run_cli
 from .utils.poses import write_poses
 
@@ -30,6 +30,56 @@ logger = logging.getLogger("casp_hloc")
 
 STATUSES = ("localized", "no_retrieval", "no_matches", "no_3d_points", "pnp_failed",
             "too_few_inliers")
+
+
+def check_inputs_fit(retrieval: dict[str, list[str]], features_file, matches_file,
+                     features: Path, matches: Path, retrieval_path: Path,
+                     max_checked: int = 2000) -> None:
+    """Refuse inputs that cannot belong together, instead of giving every query a fallback:
+    a features file that holds none of the queries, a matches file that holds none of the
+    query pairs, or matches whose indices leave the keypoints of ``features`` (a matches file
+    of another features file). Queries that are merely hard still reach PnP and the fallback.
+    Index checks read at most ``max_checked`` pairs."""
+    with h5.open_h5(features_file) as ff, h5.open_h5(matches_file) as fm:
+        _check_fit(retrieval, ff, fm, features, matches, retrieval_path, max_checked)
+
+
+def _check_fit(retrieval, features_file, matches_file, features, matches, retrieval_path,
+               max_checked) -> None:
+    queries = [q for q, dbs in retrieval.items() if dbs]
+    if not queries:
+        return
+    with_kp = [q for q in queries if h5.has_keypoints(features_file, q)]
+    if not with_kp:
+        raise ValueError(f"{features} holds none of the {len(queries)} queries of "
+                         f"{retrieval_path} (e.g. {queries[0]!r}): it is not the features file "
+                         "that matched these queries")
+    pairs = [(q, d) for q in with_kp for d in retrieval[q]]
+    found = []
+    for q, d in pairs:
+        if h5.has_pair(matches_file, q, d):
+            found.append((q, d, *h5.find_pair(matches_file, q, d)))
+    if not found:
+        raise ValueError(f"{matches} holds none of the {len(pairs)} query pairs of "
+                         f"{retrieval_path} (e.g. {pairs[0][0]} {pairs[0][1]}): it is not the "
+                         "matches file of these pairs")
+    counts: dict[str, int | None] = {}
+    for q, d, key, reverse in found[:max_checked]:
+        first, second = (d, q) if reverse else (q, d)
+        for name in (first, second):
+            if name not in counts:
+                counts[name] = h5.num_keypoints(features_file, name)
+        n0, n1 = counts[first], counts[second]
+        if n0 is None or n1 is None:
+            continue  # an image without keypoints: that query's own failure
+        matches0 = h5.read_matches0(matches_file, key)
+        worst = int(matches0.max()) if len(matches0) else -1
+        if len(matches0) > n0 or worst >= n1:
+            raise ValueError(
+                f"{matches} does not index the keypoints of {features}: pair {first} {second} "
+                f"has {len(matches0)} match slots for {n0} keypoints of {first} and indices up "
+                f"to {worst} for {n1} keypoints of {second}. Use the features file the matching "
+                "wrote with this matches file.")
 
 
 def estimate_pose(p2d: np.ndarray, p3d: np.ndarray, camera: dict, num_matches: int, conf: dict

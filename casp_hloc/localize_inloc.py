@@ -54,8 +54,8 @@ from .utils.image import read_image
 from .utils.parsers import parse_retrieval
 from .utils.cli import run as run_cli_main
 from .utils.pixels import resized_to_original
-from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
-                              write_outputs)
+from .localize_common import (check_inputs_fit, estimate_pose, localizer_cli, log_pnp_threshold,
+                              previous_run_done, write_outputs)
 
 logger = logging.getLogger("casp_hloc")
 
@@ -257,6 +257,7 @@ def main(dataset_dir: Path, retrieval: Path, features: Path, matches: Path, resu
     poses, logs, fallbacks = {}, {}, {}
     cutout_poses: dict = {}
     with h5.open_h5(features) as ff, h5.open_h5(matches) as fm:
+        check_inputs_fit(ret, ff, fm, features, matches, retrieval)
         lifted = lift_matches(dataset_dir, ret, ff, fm, conf["skip_matches"])
         log_pnp_threshold(conf["ransac"]["max_error"],
                           [max(_image_size(ff, dataset_dir, q)) for q in ret if q in ff],

@@ -49,8 +49,8 @@ from .conf import merge, to_json
 from .utils import h5, io
 from .utils.parsers import parse_image_lists, parse_retrieval
 from .utils.cli import run as run_cli_main
-from .localize_common import (estimate_pose, localizer_cli, log_pnp_threshold, previous_run_done,
-                              write_outputs)
+from .localize_common import (check_inputs_fit, estimate_pose, localizer_cli, log_pnp_threshold,
+                              previous_run_done, write_outputs)
 from .utils.pixels import hloc_to_colmap
 from .utils.poses import rotmat_to_qvec
 
@@ -324,6 +324,8 @@ def main(reference_sfm, queries: Path | list, retrieval: Path, features: Path,
         check_model_fits(model, {name_to_id[n] for q, _ in query_list
                                  for n in ret_dict.get(q, []) if n in name_to_id},
                          ff, features, inputs["reference_sfm"])
+        check_inputs_fit({q: ret_dict.get(q, []) for q, _ in query_list}, ff, fm, features,
+                         matches, retrieval)
         for qname, qcam in tqdm(query_list, desc="Localizing", unit="query"):
             db_ids = _model_ids(ret_dict.get(qname, []), name_to_id, missing_db)
             log = logs[qname] = _localize_query(model, qname, qcam, db_ids, ff, fm, conf, features)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from casp_hloc import colmap, evaluate, localize_sfm, triangulation
+from casp_hloc.localize_common import check_inputs_fit
 from casp_hloc.synthetic import make_scene, orbit_views, write_tracks
 from casp_hloc.utils import h5
 from casp_hloc.utils.poses import read_poses, rotmat_to_qvec, write_poses
@@ -301,3 +302,46 @@ def test_logs_carry_hlocs_keys(setup, tmp_path):
                                     for k in db_positions)
     assert log["num_matches"] >= n and log["num_matches_2d2d"] >= log["num_matches"]
     assert "cam_from_world" in log["PnP_ret"] and log["PnP_ret"]["num_inliers"] > 50
+
+
+def _copy_features(src, dst, skip=(), truncate=None):
+    for name in h5.list_h5_names(src):
+        if name in skip:
+            continue
+        kp, sc = h5.read_keypoints(src, name), h5.read_scores(src, name)
+        if truncate and name in truncate:
+            kp, sc = kp[:truncate[name]], sc[:truncate[name]]
+        h5.write_features(dst, name, kp, sc, h5.read_image_size(src, name))
+    return dst
+
+
+def test_inputs_that_do_not_belong_together_are_refused(setup, tmp_path):
+    """#24 item 6: a wrong matches file (or a features file without the queries) gave every
+    query a fallback pose and exit 0; now one error names the files."""
+    d, views, sfm, queries, _ = setup
+    qnames = [views[q].name for q in QUERIES]
+    run = lambda feats, matches: localize_sfm.main(  # noqa: E731
+        sfm, queries, d / "pairs-loc.txt", feats, matches, tmp_path / "poses.txt")
+    no_queries = _copy_features(d / "feats.h5", tmp_path / "noq.h5", skip=qnames)
+    with pytest.raises(ValueError, match=r"noq.h5 holds none of the 2 queries of .*pairs-loc.txt"):
+        run(no_queries, d / "matches.h5")
+    other = tmp_path / "other.h5"  # a matches file of other pairs
+    n0 = len(h5.read_keypoints(d / "feats.h5", views[0].name))
+    h5.write_matches(other, views[0].name, views[1].name, np.full(n0, -1, np.int32),
+                     np.zeros(n0, np.float32))
+    with pytest.raises(ValueError, match=r"other.h5 holds none of the 12 query pairs"):
+        run(d / "feats.h5", other)
+    # the matches index query keypoints that this features file does not have
+    short = _copy_features(d / "feats.h5", tmp_path / "short.h5", truncate={qnames[0]: 10})
+    with pytest.raises(ValueError, match=r"matches.h5 does not index the keypoints of .*short.h5"):
+        run(short, d / "matches.h5")
+    assert not (tmp_path / "poses.txt").exists()
+    # indices beyond a database image's keypoints (what localize_inloc, which has no model to
+    # compare with, relies on)
+    db_short = _copy_features(d / "feats.h5", tmp_path / "dbshort.h5", truncate={views[0].name: 5})
+    retrieval = {q: [views[0].name] for q in qnames}
+    with pytest.raises(ValueError, match=r"indices up to \d+ for 5 keypoints of view000"):
+        check_inputs_fit(retrieval, db_short, d / "matches.h5", db_short, d / "matches.h5",
+                         d / "pairs-loc.txt")
+    check_inputs_fit(retrieval, d / "feats.h5", d / "matches.h5", d / "feats.h5",
+                     d / "matches.h5", d / "pairs-loc.txt")  # the right files pass

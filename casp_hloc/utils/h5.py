@@ -353,6 +353,12 @@ def pad_pairs_of(path, num_keypoints0: Mapping[str, int]) -> None:
                     pad_matches(hfile, key, num_keypoints0[name])
 
 
+def read_matches0(path, key: str) -> np.ndarray:
+    """The stored ``matches0`` of pair group ``key`` (as :func:`find_pair` names it)."""
+    with open_h5(path) as hfile:
+        return hfile[key][MATCHES0][()]
+
+
 def get_matches(path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) int64 [index in name0, index in name1] and (M,) float32 scores, either stored order."""
     with open_h5(path) as hfile:
