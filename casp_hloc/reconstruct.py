@@ -51,7 +51,7 @@ from typing import Iterator
 from . import colmap, viz_3d
 from .conf import merge, parse_overrides, to_json
 from .sfm_pairs import pairs_for_images, retrieval_pairs
-from .triangulation import import_features_and_matches, move_model
+from .triangulation import import_features_and_matches, mark_running, move_model
 from .utils import records, viz
 from .utils.image import list_images
 from .utils.parsers import parse_image_list, parse_pairs, write_pairs
@@ -348,11 +348,10 @@ def _fail(job: _Job, summary: dict, db_stats: dict, attempts: list[dict]) -> Non
 
 def _keep_largest(sfm_dir: Path, best_dir: Path) -> colmap.SfMModel:
     """Copy the model files of ``best_dir`` into ``sfm_dir`` (replacing an earlier model)."""
-    for f in ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin"):
-        if (sfm_dir / f).exists():
-            (sfm_dir / f).unlink()
-    tmp = sfm_dir / ".best.tmp"
-    tmp.mkdir(exist_ok=True)
+    tmp = sfm_dir / ".best.tmp"  # the new model complete here first, then moved over the old
+    if tmp.exists():  # left by a killed run
+        shutil.rmtree(tmp)
+    tmp.mkdir()
     for f in best_dir.iterdir():
         (tmp / f.name).write_bytes(f.read_bytes())
     move_model(tmp, sfm_dir)
@@ -420,6 +419,8 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
         return colmap.Reconstruction(job.sfm_dir)
     logger.info("Reconstruct conf: %s", to_json(conf))
     colmap.check_version()
+    job.sfm_dir.mkdir(parents=True, exist_ok=True)
+    mark_running(job.summary_path, conf, inputs)  # a kill from here on is redone, not skipped
     with job.timed("pairs"):
         pair_list, pairs_path, skip_missing = _pairs(job, pairs, features is not None,
                                                      image_list is not None)

@@ -138,18 +138,30 @@ def import_features_and_matches(database: Path, name_to_id: dict[str, int], feat
 
 
 def move_model(src: Path, dst: Path) -> None:
-    """Move the model files of ``src`` into ``dst`` (each file made durable, then atomically
-    replaced)."""
+    """Move the complete model of ``src`` into ``dst``: each file made durable, then atomically
+    replaced; files of an older model in ``dst`` that the new one lacks (``rigs.bin``...) are
+    removed only after. The caller marks the run record unfinished first (:func:`mark_running`),
+    so that a kill in between is redone, never taken for a finished model."""
     dst.mkdir(parents=True, exist_ok=True)
     for f in MODEL_FILES:
         if (src / f).exists():
             io.publish(src / f, dst / f)
+        elif (dst / f).exists():
+            (dst / f).unlink()
+
+
+def mark_running(record: Path, conf: dict, inputs: dict) -> None:
+    """Replace ``record`` by one of this conf and inputs with ``status: running``: until the
+    run writes its final record, a rerun redoes it (and another conf is still refused)."""
+    records.write_record(record, {"status": "running", "conf": records.jsonable(conf),
+                                  "inputs": inputs})
 
 
 def _check_resume(record: Path, conf: dict, inputs: dict, overwrite: bool) -> dict | None:
     old = records.check_record(record, {"conf": conf, "inputs": inputs}, overwrite,
                                subject=record.parent, keys=("conf", "inputs"))
-    if old is not None and all((record.parent / f).exists() for f in MODEL_FILES[:3]):
+    if old is not None and old.get("status") != "running" and \
+            all((record.parent / f).exists() for f in MODEL_FILES[:3]):
         return old
     return None
 
@@ -280,6 +292,7 @@ def main(sfm_dir: Path, reference_model: Path, image_dir: Path | None, pairs: Pa
     logger.info("Triangulation conf: %s", to_json(conf))
     colmap.check_version()
     sfm_dir.mkdir(parents=True, exist_ok=True)
+    mark_running(record, conf, inputs)
     t0 = time.perf_counter()
     pair_list = parse_pairs(pairs, allow_empty=True)
     database, import_stats = _database(sfm_dir, reference_model, pairs, pair_list, features,

@@ -173,7 +173,6 @@ def test_cli(setup, tmp_path):
 def test_strecha_triangulate_and_localize_with_sift(shared_dir, tmp_path):
     """Real data, the hloc route end to end with OpenCV SIFT h5 files: triangulate
     fountain-P11 from its ground-truth poses without two images, then localize them."""
-    from pathlib import Path
     scene = shared_dir / "data" / "multiview_strecha" / "fountain-P11"
     if not scene.exists():
         pytest.skip(f"{scene} not available")

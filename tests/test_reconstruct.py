@@ -257,3 +257,32 @@ def test_retrieval_pairs_for_a_larger_folder(setup, tmp_path):
     assert {frozenset(r.split()) for r in ranked} == {frozenset(p) for p in pairs}
     assert (tmp_path / "o" / "global-feats-casp_gem.h5").exists()
     assert colmap.model_stats(out)["num_reg_images"] == len(views)
+
+
+def test_a_killed_overwrite_is_redone_not_skipped(setup, tmp_path, monkeypatch):
+    """#24 item 9: killing ``reconstruct --overwrite`` while it wrote the model left sfm/
+    without points3D.bin, and the next plain run said "already done; skipping"."""
+    from casp_hloc.utils import io
+
+    d, views, tracks, params = setup
+    kwargs = dict(conf=FAST, camera_model="PINHOLE", camera_params=params,
+                  features=d / "feats.h5", matches=d / "matches.h5")
+    out = reconstruct.main(d / "images", tmp_path / "out", **kwargs)
+    before = {f: (out / f).read_bytes() for f in ("cameras.bin", "images.bin", "points3D.bin")}
+    real = io.publish
+
+    def killed(tmp, final):  # the kill lands after the first model file was replaced
+        if str(final).endswith("images.bin"):
+            raise KeyboardInterrupt
+        real(tmp, final)
+
+    monkeypatch.setattr(io, "publish", killed)
+    with pytest.raises(KeyboardInterrupt):
+        reconstruct.main(d / "images", tmp_path / "out", overwrite=True, **kwargs)
+    monkeypatch.setattr(io, "publish", real)
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
+    assert (out / "points3D.bin").read_bytes() == before["points3D.bin"]  # nothing deleted first
+    out = reconstruct.main(d / "images", tmp_path / "out", **kwargs)  # plain rerun: redone
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "ok" and s["num_reg_images"] == len(views)
+    assert colmap.model_stats(out)["num_points3D"] == s["num_points3D"] > 300

@@ -184,3 +184,26 @@ def test_cli_takes_hlocs_flag_names(setup, tmp_path):
                              "--matches", str(d / "matches.h5"), "--skip_geometric_verification",
                              "num_threads=1"])
     assert json.loads((out / "triangulation.json").read_text())["conf"]["verification"] == "none"
+
+
+def test_a_killed_rerun_is_redone_not_skipped(setup, tmp_path, monkeypatch):
+    """#24 item 9 (triangulation): a run killed after it began replacing an earlier model of the
+    same conf left a record that the next run took for a finished model."""
+    d, views, tracks, ref, _ = setup
+    args = (tmp_path / "sfm", ref, None, d / "pairs.txt", d / "feats.h5", d / "matches.h5")
+    triangulation.main(*args, conf=FAST)
+
+    def killed(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(triangulation, "_triangulate", killed)
+    with pytest.raises(KeyboardInterrupt):
+        triangulation.main(*args, conf=FAST, overwrite=True)
+    monkeypatch.undo()
+    rec = json.loads((tmp_path / "sfm" / "triangulation.json").read_text())
+    assert rec["status"] == "running"
+    stamp = (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns
+    triangulation.main(*args, conf=FAST)  # redone, not skipped
+    assert (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns != stamp
+    rec = json.loads((tmp_path / "sfm" / "triangulation.json").read_text())
+    assert "status" not in rec and rec["stats"]["num_points3D"] > 0
