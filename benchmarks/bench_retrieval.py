@@ -29,7 +29,7 @@ SCENES = {
 }
 
 
-def covisible_pairs(images: Path, out: Path, min_shared: int) -> tuple[set, int]:
+def covisible_pairs(images: Path, out: Path, min_shared: int, threads: int = 2) -> tuple[set, int]:
     """Unordered covisible pairs of the largest SIFT model and its number of registered images."""
     import pycolmap
 
@@ -37,7 +37,7 @@ def covisible_pairs(images: Path, out: Path, min_shared: int) -> tuple[set, int]
     if not done.exists():
         from colmap_sift import sift_reconstruct
 
-        res = sift_reconstruct(images, out, num_threads=2)
+        res = sift_reconstruct(images, out, num_threads=threads)
         model_dir, _ = max(res["models"], key=lambda m: m[1]["num_reg_images"])
         done.write_text(str(model_dir))
     rec = pycolmap.Reconstruction(done.read_text().strip())
@@ -49,12 +49,13 @@ def covisible_pairs(images: Path, out: Path, min_shared: int) -> tuple[set, int]
     return pairs, len(names)
 
 
-def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int) -> dict:
+def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int,
+              threads: int = 2) -> dict:
     from casp_hloc import extract_global, pairs_from_retrieval
     from casp_hloc.utils.image import list_images
     from casp_hloc.utils.parsers import parse_retrieval
 
-    truth, n_reg = covisible_pairs(images, out / "sift", min_shared)
+    truth, n_reg = covisible_pairs(images, out / "sift", min_shared, threads)
     n = len(list_images(images))
     t0 = time.perf_counter()
     desc = extract_global.main({}, images, out, overwrite=True)
@@ -82,7 +83,8 @@ def main(argv=None) -> list[dict]:
     import torch
 
     torch.set_num_threads(args.threads)
-    rows = [run_scene(s, SCENES[s], args.outputs / s, args.k, args.min_shared) for s in args.scenes]
+    rows = [run_scene(s, SCENES[s], args.outputs / s, args.k, args.min_shared, args.threads)
+            for s in args.scenes]
     from casp_hloc.utils import io
 
     io.write_text(args.outputs / "retrieval.json", json.dumps(rows, indent=1))

@@ -229,6 +229,9 @@ def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, 
                         len(kept), features)
     fixed = h5.find_features(ref_paths(features_ref), names)
     own = h5.find_features([existing], names - set(fixed) - renewed) if existing else {}
+    check_same_images(sizes, fixed, features_ref, "recompute the reference features")
+    check_same_images(sizes, own, features, "write new outputs, or --overwrite when no other "
+                      "stored pair uses them")
     grown = own if conf["extend_keypoints"] else {}
     if not conf["extend_keypoints"]:
         fixed = {**fixed, **own}
@@ -239,6 +242,20 @@ def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, 
         registry=registry_after(existing, features, matches), raw_dir=_raw_dir(matches),
         journal=_raw_dir(matches) / "commit.json", conf=conf, max_kps=max_kps,
         fingerprint=conf_fp, overwrite=overwrite, dist=dist)
+
+
+def check_same_images(sizes: dict, stored: dict, source, fix: str) -> None:
+    """Refuse images whose size differs from the ``image_size`` stored with their keypoints in
+    ``source`` (the file was replaced, e.g. by a resized copy): new matches would mix two
+    coordinate frames in one keypoint set."""
+    changed = [(n, tuple(v[2]), sizes[n]) for n, v in sorted(stored.items())
+               if v[2] is not None and n in sizes and tuple(v[2]) != tuple(sizes[n])]
+    if changed:
+        name, was, now = changed[0]
+        raise ValueError(
+            f"{len(changed)} image(s) changed since their keypoints were stored in {source}, "
+            f"e.g. {name}: {now[0]}x{now[1]} now, {was[0]}x{was[1]} then. Restore the images, "
+            f"or {fix}.")
 
 
 def _raw_dir(matches: Path) -> Path:

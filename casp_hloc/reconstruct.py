@@ -106,6 +106,10 @@ confs = {
                 "triangulation": {"ignore_two_view_tracks": False}}},
         ],
         "retry_below": 0.95,
+        # an image COLMAP registers observing fewer 3D points than this is taken out of its
+        # model (and does not count for the largest-model choice): e.g. a photo of another
+        # place that the relaxed retries placed without the model's structure
+        "min_image_points": 15,
         # 1 thread: the same model for the same inputs and seed, run after run (tested); with
         # more threads COLMAP's parallel parts are free to schedule work differently, and
         # repeatability is not guaranteed
@@ -159,7 +163,8 @@ def _map(database: Path, models_dir: Path, images: Path, conf: dict, num_images:
                            num_images, json.dumps(overrides), seed)
         found = colmap.incremental_mapping(database, out, image_dir=images, options=options,
                                            num_threads=conf["num_threads"], seed=seed,
-                                           verbose=verbose, progress=True)
+                                           verbose=verbose, progress=True,
+                                           min_image_points=int(conf["min_image_points"]))
         log = colmap.mapping_log_summary(out / "colmap.log")
         record = {"attempt": k, "seed": seed, "overrides": overrides,
                   "models": [[s["num_reg_images"], s["num_points3D"]] for _, s in found],
@@ -171,7 +176,7 @@ def _map(database: Path, models_dir: Path, images: Path, conf: dict, num_images:
         logger.info("Mapping attempt %d: %d model(s) %s (registered images, points)%s.", k,
                     len(found), record["models"],
                     f"; COLMAP: {record['reason']}" if "reason" in record else "")
-        models += found
+        models += [(d, s) for d, s in found if s["num_reg_images"] >= 2]  # a model is >= 2 images
     models.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"], str(x[0])))
     return models, attempts
 
@@ -371,7 +376,13 @@ def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
         "other_models": [{"path": str(d), **s} for d, s in models[1:]],
         "registered": registered,
         "unregistered": sorted(set(job.names) - set(registered)),
+        "left_out": {name: f"registered by COLMAP observing {n} 3D points (< min_image_points "
+                           f"{job.conf['min_image_points']}): taken out of the model"
+                     for name, n in sorted(best_stats.get("weak_images", {}).items())},
     })
+    if summary["left_out"]:
+        logger.warning("Left out of the model (registered without its structure): %s",
+                       ", ".join(summary["left_out"]))
     if len(models) > 1:
         logger.warning("%d other model(s) were built and not kept: %s", len(models) - 1,
                        [(s["num_reg_images"], s["num_points3D"]) for _, s in models[1:]])

@@ -23,3 +23,27 @@ def test_mapping_from_exact_matches(tmp_path, data):
     assert models[0][1]["mean_reprojection_error"] < 0.01
     with pytest.raises(ValueError, match="Invalid COLMAP"):
         colmap.incremental_mapping(db, tmp_path / "m2", options={"not_an_option": 1})
+
+
+def test_images_without_the_models_structure_are_taken_out(tmp_path, data):
+    """#24 item 1: an image registered observing (almost) none of the model's points is
+    deregistered before the models are compared, and named with its point count."""
+    from casp_hloc.colmap.mapping import deregister_weak_images
+
+    _, views, tracks = data
+    _, db, n2i = database_with_keypoints(tmp_path, views, tracks)
+    colmap.import_matches(db, n2i, all_matches(views, tracks), geometry_config="calibrated")
+    opts = {"min_model_size": 3}
+    (d, stats), = colmap.incremental_mapping(db, tmp_path / "a", num_threads=1, options=opts,
+                                             min_image_points=1)
+    assert stats["num_reg_images"] == len(views) and stats["weak_images"] == {}
+    rec = colmap.Reconstruction(d)
+    counts = {rec.images[i].name: rec.images[i].num_points3D for i in rec.reg_image_ids()}
+    weakest = min(counts, key=counts.get)
+    assert deregister_weak_images(rec, counts[weakest] + 1) == {weakest: counts[weakest]}
+    assert rec.num_reg_images() == len(views) - 1
+    assert not rec.images[rec.find_image_with_name(weakest).image_id].has_pose
+    # through the mapping: with an impossible bar every image is out, and the stats say so
+    (d, stats), = colmap.incremental_mapping(db, tmp_path / "b", num_threads=1, options=opts,
+                                             min_image_points=10 ** 6)
+    assert stats["num_reg_images"] == 0 and sorted(stats["weak_images"]) == sorted(counts)

@@ -526,3 +526,27 @@ def test_the_summary_describes_the_files_as_they_now_are(tmp_path, caplog):
     line = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Wrote")][-1]
     assert "f.h5 (3 images; this run: 2 images" in line, line
     assert "m.h5 (2 pairs; this run: 1 pairs" in line, line
+
+
+def test_an_image_replaced_by_a_resized_copy_is_refused(tmp_path):
+    """#24 item 3: an image replaced under its name (here by a half-size copy) and then
+    extended mixed two coordinate frames in one keypoint set and kept the old image_size."""
+    import cv2
+
+    write_images(tmp_path / "images")
+    (tmp_path / "p1.txt").write_text("a.jpg b.jpg\n")
+    (tmp_path / "p2.txt").write_text("a.jpg sub/c.png\n")
+    f1, m1 = match_pairs.main(small_conf(), tmp_path / "p1.txt", tmp_path / "images",
+                              tmp_path / "run", weights="random")
+    before = f1.read_bytes(), m1.read_bytes()
+    img = cv2.imread(str(tmp_path / "images" / "a.jpg"))
+    cv2.imwrite(str(tmp_path / "images" / "a.jpg"), img[::2, ::2])
+    for conf in (small_conf(), small_conf(extend_keypoints=True)):
+        with pytest.raises(ValueError, match=r"1 image\(s\) changed since their keypoints were "
+                                             r"stored in .*a.jpg: \d+x\d+ now"):
+            match_pairs.main(conf, tmp_path / "p2.txt", tmp_path / "images", tmp_path / "run",
+                             weights="random")
+    assert (f1.read_bytes(), m1.read_bytes()) == before  # nothing written
+    with pytest.raises(ValueError, match="recompute the reference features"):  # as a reference
+        match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images",
+                         tmp_path / "loc", features_ref=f1, weights="random")

@@ -116,3 +116,30 @@ def test_sacre_coeur_with_the_shipped_weights_registers_nine_or_more(shared_dir,
     s = json.loads((sfm / "summary.json").read_text())
     assert s["num_reg_images"] >= 9, s
     assert s["num_points3D"] >= 1000 and s["mean_reprojection_error"] < 1.5
+
+
+def test_a_photo_of_another_place_is_left_out(shared_dir, tmp_path):
+    """#24 item 1: 4 fountain-P11 photos + 1 sacre_coeur photo gave "Registered 5 / 5": a
+    relaxed retry registered the stranger without the model's structure and that model
+    replaced the correct one. Now the stranger is left out (named in the summary) and the
+    kept model is the fountain's."""
+    from casp_hloc.weights import DEFAULT_WEIGHTS, resolve_weights
+
+    fountain = shared_dir / "data" / "multiview_strecha" / "fountain-P11" / "images"
+    sacre = shared_dir / "datasets" / "sacre_coeur" / "mapping"
+    if not fountain.is_dir() or not sacre.is_dir():
+        pytest.skip("fountain-P11 / sacre_coeur not available")
+    try:
+        resolve_weights(DEFAULT_WEIGHTS)
+    except FileNotFoundError as e:
+        pytest.skip(f"no shipped weights: {e}")
+    images = tmp_path / "images"
+    images.mkdir()
+    for name in ("0003.jpg", "0004.jpg", "0005.jpg", "0006.jpg"):
+        (images / name).symlink_to(fountain / name)
+    stranger = sorted(p for p in sacre.iterdir() if p.suffix.lower() == ".jpg")[0]
+    (images / "stranger.jpg").symlink_to(stranger)
+    sfm = reconstruct.main(images, tmp_path / "o")
+    s = json.loads((sfm / "summary.json").read_text())
+    assert "stranger.jpg" not in s["registered"] and "stranger.jpg" in s["unregistered"], s
+    assert s["num_reg_images"] == 4 and s["num_points3D"] >= 500

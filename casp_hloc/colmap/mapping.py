@@ -71,14 +71,30 @@ def _progress_callbacks(stderr_fd: int, num_images: int | None) -> Iterator[dict
         stream.close()
 
 
-def _write_models(models: Mapping[int, "pycolmap.Reconstruction"], output_dir: Path
-                  ) -> list[tuple[Path, dict]]:
+def deregister_weak_images(rec: "pycolmap.Reconstruction", min_points: int) -> dict[str, int]:
+    """Deregister (in place) every registered image of ``rec`` that observes fewer than
+    ``min_points`` 3D points — e.g. one COLMAP's relaxed registration placed without the
+    model's structure, like a photo of another place — so that it neither counts as
+    registered nor makes its model the largest; returns ``{name: points it observed}``."""
+    weak = {}
+    for image_id in list(rec.reg_image_ids()):
+        image = rec.images[image_id]
+        if image.num_points3D < min_points:
+            weak[image.name] = int(image.num_points3D)
+            rec.deregister_frame(image.frame_id)
+    return weak
+
+
+def _write_models(models: Mapping[int, "pycolmap.Reconstruction"], output_dir: Path,
+                  min_image_points: int = 0) -> list[tuple[Path, dict]]:
     out = []
     for idx, rec in models.items():
         d = output_dir / str(idx)
         d.mkdir(exist_ok=True)
+        weak = deregister_weak_images(rec, min_image_points) if min_image_points > 0 else {}
         rec.write(str(d))
-        out.append((d, model_stats(model_from_reconstruction(rec, d, with_points2D=False))))
+        stats = model_stats(model_from_reconstruction(rec, d, with_points2D=False))
+        out.append((d, {**stats, "weak_images": weak}))
     out.sort(key=lambda x: (-x[1]["num_reg_images"], -x[1]["num_points3D"], str(x[0])))
     return out
 
@@ -87,11 +103,15 @@ def incremental_mapping(database_path: str | Path, output_dir: str | Path,
                         image_dir: str | Path | None = None, options: Mapping | None = None,
                         image_names: list[str] | None = None, num_threads: int = 1,
                         seed: int | None = 0, verbose: bool = False,
-                        progress: bool = False) -> list[tuple[Path, dict]]:
+                        progress: bool = False, min_image_points: int = 0
+                        ) -> list[tuple[Path, dict]]:
     """COLMAP incremental mapping. Writes each model to ``output_dir/<k>/`` and COLMAP's log
     to ``output_dir/colmap.log`` (see :func:`mapping_log_summary`); returns
     ``[(model_dir, model_stats)]`` sorted by registered images (largest first); an empty
-    list means no model could be built (COLMAP's silent failure made explicit).
+    list means no model could be built (COLMAP's silent failure made explicit). With
+    ``min_image_points`` > 0, images registered with fewer 3D points are deregistered first
+    (:func:`deregister_weak_images`; stats key ``weak_images``), so the stats and the order
+    count only images the model's structure holds.
 
     With a ``seed`` and ``num_threads=1`` the result is a function of the database and the
     options only (identical run after run); more threads make COLMAP's multi-threaded parts
@@ -112,4 +132,4 @@ def incremental_mapping(database_path: str | Path, output_dir: str | Path,
         with _progress_callbacks(stderr_fd, num_images) as callbacks:
             models = pycolmap.incremental_mapping(str(database_path), str(image_dir or output_dir),
                                                   str(output_dir), options=opts, **callbacks)
-    return _write_models(models, output_dir)
+    return _write_models(models, output_dir, min_image_points)
