@@ -5,9 +5,13 @@
 
 Ground truth per scene: the covisible pairs of a COLMAP SIFT reconstruction of its photos
 (pairs sharing at least ``--min_shared`` 3D points; ``colmap_sift.sift_reconstruct``, made once
-into ``--outputs``). For each k: recall = covisible pairs found among the top-k retrieval pairs
+into ``--outputs``), or, where that model registers under 80 % of the images, the pairs that
+exhaustive SIFT matching verified with at least ``--min_shared`` inliers (the table names the
+rule). For each k: recall = covisible pairs found among the top-k retrieval pairs
 (``casp_hloc.extract_global`` + ``casp_hloc.pairs_from_retrieval``, a pair counts in either
-direction), the number of pairs to match against exhaustive matching, and the descriptor time.
+direction), the number of pairs to match against exhaustive matching, and the descriptor time;
+with ``--pair_seconds`` (the measured matching time per pair of the reconstruct preset on this
+machine) also the matching time of exhaustive and top-k pairs.
 """
 from __future__ import annotations
 
@@ -16,6 +20,8 @@ import json
 import logging
 import time
 from pathlib import Path
+
+from casp_hloc.utils.image import list_images
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
@@ -29,38 +35,49 @@ SCENES = {
 }
 
 
-def covisible_pairs(images: Path, out: Path, min_shared: int, threads: int = 2) -> tuple[set, int]:
-    """Unordered covisible pairs of the largest SIFT model and its number of registered images."""
-    import pycolmap
+def covisible_pairs(images: Path, out: Path, min_shared: int, threads: int = 2
+                    ) -> tuple[set, int, str]:
+    """Unordered covisible pairs and the number of images the SIFT model registers. The pairs:
+    those sharing at least ``min_shared`` 3D points of the largest SIFT model when it registers
+    at least 80 % of the images; otherwise (e.g. a forward-moving street sequence where
+    COLMAP's initialisation finds no wide enough pair) the pairs that exhaustive SIFT matching
+    verified with at least ``min_shared`` inliers. The third value names the rule used."""
+    from casp_hloc import colmap
 
     done = out / "largest.txt"
     if not done.exists():
         from colmap_sift import sift_reconstruct
 
         res = sift_reconstruct(images, out, num_threads=threads)
-        model_dir, _ = max(res["models"], key=lambda m: m[1]["num_reg_images"])
-        done.write_text(str(model_dir))
-    rec = pycolmap.Reconstruction(done.read_text().strip())
-    seen = {im.name: {p.point3D_id for p in im.points2D if p.has_point3D()}
-            for im in rec.images.values() if im.has_pose}
+        best = max(res["models"], key=lambda m: m[1]["num_reg_images"]) if res["models"] else None
+        done.write_text(str(best[0]) if best else "")
+    n = len(list_images(images))
+    model = done.read_text().strip()
+    rec = colmap.read_model(model) if model else None
+    n_reg = sum(im.registered for im in rec.images.values()) if rec is not None else 0
+    if rec is None or n_reg < 0.8 * n:
+        pairs = set(colmap.verified_pairs(out / "database.db", min_shared))
+        return pairs, n_reg, f"SIFT-verified pairs, >= {min_shared} inliers"
+    seen = {im.name: set(im.point3D_ids[im.point3D_ids >= 0].tolist())
+            for im in rec.images.values() if im.registered}
     names = sorted(seen)
     pairs = {(a, b) for i, a in enumerate(names) for b in names[i + 1:]
              if len(seen[a] & seen[b]) >= min_shared}
-    return pairs, len(names)
+    return pairs, n_reg, f"SIFT model, >= {min_shared} shared points"
 
 
 def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int,
               threads: int = 2) -> dict:
     from casp_hloc import extract_global, pairs_from_retrieval
-    from casp_hloc.utils.image import list_images
     from casp_hloc.utils.parsers import parse_retrieval
 
-    truth, n_reg = covisible_pairs(images, out / "sift", min_shared, threads)
+    truth, n_reg, rule = covisible_pairs(images, out / "sift", min_shared, threads)
     n = len(list_images(images))
     t0 = time.perf_counter()
     desc = extract_global.main({}, images, out, overwrite=True)
     t_desc = time.perf_counter() - t0
-    row = {"scene": name, "images": n, "sift_registered": n_reg, "covisible_pairs": len(truth),
+    row = {"scene": name, "images": n, "sift_registered": n_reg, "truth": rule,
+           "covisible_pairs": len(truth),
            "exhaustive_pairs": n * (n - 1) // 2, "descriptor_s": round(t_desc, 1), "k": {}}
     for k in ks:
         got = parse_retrieval(pairs_from_retrieval.main(desc, out / f"pairs-top{k}.txt", k))
@@ -78,6 +95,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--min_shared", type=int, default=30)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--outputs", type=Path, default=ROOT / "outputs" / "retrieval")
+    p.add_argument("--pair_seconds", type=float, default=None,
+                   help="matching seconds per pair on this machine (adds matching-time columns)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s %(levelname)s] %(message)s")
     import torch
@@ -88,14 +107,20 @@ def main(argv=None) -> list[dict]:
     from casp_hloc.utils import io
 
     io.write_text(args.outputs / "retrieval.json", json.dumps(rows, indent=1))
-    print("| scene | images | covisible pairs (SIFT, >= %d points) | exhaustive pairs | "
-          % args.min_shared + " | ".join(f"top-{k}: pairs / recall" for k in args.k)
-          + " | descriptors (s) |")
-    print("|" + "---|" * (5 + len(args.k)))
+    ks, t = args.k, args.pair_seconds
+    print("| scene | images | covisible pairs (rule) | exhaustive pairs | "
+          + " | ".join(f"top-{k}: pairs / recall" for k in ks) + " | descriptors (s) |"
+          + ("".join([" matching exhaustive (min) |"] + [f" matching top-{k} (min) |" for k in ks])
+             if t else ""))
+    print("|" + "---|" * (5 + len(ks) + ((1 + len(ks)) if t else 0)))
     for r in rows:
-        cells = [f"{r['k'][k]['pairs']} / {r['k'][k]['recall']:.2f}" for k in args.k]
-        print(f"| {r['scene']} | {r['images']} | {r['covisible_pairs']} | {r['exhaustive_pairs']} | "
-              + " | ".join(cells) + f" | {r['descriptor_s']} |")
+        cells = [f"{r['k'][k]['pairs']} / {r['k'][k]['recall']:.2f}" for k in ks]
+        line = (f"| {r['scene']} | {r['images']} | {r['covisible_pairs']} ({r['truth']}) | "
+                f"{r['exhaustive_pairs']} | " + " | ".join(cells) + f" | {r['descriptor_s']} |")
+        if t:
+            line += "".join(f" {n * t / 60:.1f} |" for n in
+                            [r["exhaustive_pairs"]] + [r["k"][k]["pairs"] for k in ks])
+        print(line)
     return rows
 
 

@@ -54,3 +54,16 @@ def test_import_images_camera_modes(tmp_path, data):
         colmap.import_images(tmp_path / "db.db", tmp_path, ["a.png", "c.png"], camera_mode="single")
     with pytest.raises(ValueError, match="camera_mode"):
         colmap.import_images(tmp_path / "db.db", tmp_path, ["a.png"], camera_mode="weird")
+
+
+def test_verified_pairs_name_the_pairs_and_their_inliers(tmp_path, data):
+    _, views, tracks = data
+    _, db, n2i = database_with_keypoints(tmp_path, views, tracks)
+    assert colmap.verified_pairs(db) == {}
+    rows = all_matches(views, tracks)
+    colmap.import_matches(db, n2i, rows, geometry_config="calibrated")
+    got = colmap.verified_pairs(db)
+    want = {tuple(sorted((a, b))): len(m) for a, b, m in rows}
+    assert got == want
+    cut = sorted(want.values())[len(want) // 2]
+    assert colmap.verified_pairs(db, cut) == {k: v for k, v in want.items() if v >= cut}

@@ -32,8 +32,8 @@ pycolmap 4.2 pitfalls handled here:
   the hloc convention here.
 """
 from .cameras import camera_to_dict, make_camera
-from .database import (CAMERA_MODES, camera_mode_name, create_database_from_model, database_stats, import_images,
-                       import_keypoints, import_matches)
+from .database import (CAMERA_MODES, camera_mode_name, create_database_from_model, database_stats,
+                       import_images, import_keypoints, import_matches, verified_pairs)
 from .mapping import incremental_mapping, triangulate_points
 from .mapping_log import mapping_failure_reason, mapping_log_summary
 from .model import (INVALID_ID, ImageData, Reconstruction, SfMModel, covisibility,
@@ -50,6 +50,7 @@ __all__ = [
     "import_keypoints", "import_matches", "incremental_mapping", "make_camera",
     "mapping_failure_reason", "mapping_log_summary", "model_stats", "read_model",
     "Reconstruction", "is_reconstruction", "camera_mode_name",
-    "sift_extractor", "triangulate_points", "verify_matches", "verify_with_known_poses",
+    "sift_extractor", "triangulate_points", "verified_pairs", "verify_matches",
+    "verify_with_known_poses",
     "write_model",
 ]

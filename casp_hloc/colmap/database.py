@@ -173,3 +173,17 @@ def database_stats(database_path: str | Path) -> dict:
                 "num_verified_pairs": int(sum(1 for n in inliers if n > 0)),
                 "num_geometry_rows": db.num_verified_image_pairs(),
                 "num_inlier_matches": db.num_inlier_matches()}
+
+
+def verified_pairs(database_path: str | Path, min_inliers: int = 1) -> dict[tuple[str, str], int]:
+    """``{(name0, name1): inlier matches}`` of the pairs the database's verification kept with
+    at least ``min_inliers`` inliers (names in sorted order within a pair)."""
+    with pycolmap.Database.open(str(database_path)) as db:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    out = {}
+    for pair_id, n in zip(pair_ids, inliers):
+        if n >= max(min_inliers, 1):
+            a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
+            out[(a, b) if a < b else (b, a)] = int(n)
+    return out
