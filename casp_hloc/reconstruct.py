@@ -54,7 +54,7 @@ from .sfm_pairs import pairs_for_images, retrieval_pairs
 from .triangulation import import_features_and_matches, mark_running, move_model
 from .utils import records, viz
 from .utils.image import list_images
-from .utils.parsers import parse_image_list, parse_pairs, write_pairs
+from .utils.parsers import check_pair_names, parse_image_list, parse_pairs, write_pairs
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -242,6 +242,7 @@ def _image_names(images: Path, image_list, features: Path | None,
             raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
     if len(names) < 2:
         raise ValueError(f"Reconstruction needs at least 2 images, found {len(names)} in {images}")
+    check_pair_names(names)  # its pairs file could not hold them
     return names
 
 
@@ -416,6 +417,7 @@ def main(image_dir: Path, outputs: Path, pairs: Path | None = None, conf: dict |
     conf = merge(confs["casp_sfm"], conf or {})
     images, outputs = Path(image_dir), Path(outputs)
     camera_mode = colmap.camera_mode_name(camera_mode)
+    colmap.check_camera_params(camera_model, camera_params)  # before any matching
     names = _image_names(images, image_list, features, matches)
     outputs.mkdir(parents=True, exist_ok=True)
     inputs = {"images": str(images), "pairs": str(pairs) if pairs else None,

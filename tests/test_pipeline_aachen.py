@@ -247,6 +247,9 @@ def test_malformed_inputs_fail_before_matching(dataset, tmp_path, no_matching):
         pipeline.main(outputs=tmp_path / "out", dataset=ds, weights="random")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         pipeline.main(outputs=tmp_path / "out", dataset=tmp_path / "nowhere", query_pairs=pairs)
+    # #24 item 14: a missing dataset said "--query_pairs is required"
+    with pytest.raises(FileNotFoundError, match="Aachen dataset folder does not exist: .*nowhere"):
+        pipeline.main(outputs=tmp_path / "out", dataset=tmp_path / "nowhere")
 
 
 def test_pairs_of_unlisted_queries_are_skipped(dataset, tmp_path, no_matching):

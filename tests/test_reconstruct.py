@@ -117,6 +117,19 @@ def test_degenerate_inputs(setup, tmp_path):
                          camera_params=params, features=d / "feats.h5", matches=empty)
     s = json.loads((tmp_path / "o3" / "sfm" / "summary.json").read_text())
     assert s["status"] == "failed" and s["database"]["num_inlier_matches"] == 0
+    # #24 item 14: refused before any work, in our words (were COLMAP's check failure after
+    # the matching, and a pairs file written with a spaced name that then failed to parse)
+    with pytest.raises(ValueError, match="PINHOLE takes 4 values"):
+        reconstruct.main(d / "images", tmp_path / "o4", camera_model="PINHOLE",
+                         camera_params="1,2,3", weights="random")
+    spaced = tmp_path / "spaced"
+    spaced.mkdir()
+    for k, v in enumerate(views[:2]):
+        (spaced / f"view {k}.png").write_bytes((d / "images" / v.name).read_bytes())
+    with pytest.raises(ValueError, match="contain whitespace.*'view 0.png'"):
+        reconstruct.main(spaced, tmp_path / "o5", weights="random")
+    assert not (tmp_path / "o4").exists() or not any((tmp_path / "o4").rglob("*.h5"))
+    assert not (tmp_path / "o5" / "pairs-sfm.txt").exists()
 
 
 def _two_views(d, views, tmp_path):

@@ -31,7 +31,7 @@ pycolmap 4.2 pitfalls handled here:
 * COLMAP SIFT (:func:`sift_extractor`) for baselines without CasP weights, keypoints moved to
   the hloc convention here.
 """
-from .cameras import camera_to_dict, make_camera
+from .cameras import camera_to_dict, check_camera_params, make_camera
 from .database import (CAMERA_MODES, camera_mode_name, create_database_from_model, database_stats,
                        import_images, import_keypoints, import_matches, verified_pairs)
 from .mapping import incremental_mapping, triangulate_points
@@ -45,6 +45,7 @@ from .version import TESTED_PYCOLMAP, captured_log, check_version, colmap_loggin
 
 __all__ = [
     "CAMERA_MODES", "INVALID_ID", "TESTED_PYCOLMAP", "ImageData", "SfMModel", "camera_to_dict",
+    "check_camera_params",
     "captured_log", "check_version", "colmap_logging", "covisibility",
     "create_database_from_model", "database_stats", "estimate_absolute_pose", "import_images",
     "import_keypoints", "import_matches", "incremental_mapping", "make_camera",

@@ -13,6 +13,26 @@ import pycolmap
 from ..utils.pixels import hloc_to_colmap
 
 
+def check_camera_params(camera_model: str, camera_params: str | None) -> None:
+    """Refuse an unknown COLMAP camera model, or ``camera_params`` ("f,cx,cy,k", COLMAP's order)
+    that are not numbers or not as many as the model has, naming the model's parameters."""
+    if camera_model not in pycolmap.CameraModelId.__members__:
+        raise ValueError(f"Unknown COLMAP camera model '{camera_model}' (known: "
+                         f"{', '.join(sorted(pycolmap.CameraModelId.__members__))})")
+    if not camera_params:
+        return
+    names = pycolmap.Camera(model=camera_model, width=1, height=1).params_info
+    try:
+        values = [float(v) for v in str(camera_params).split(",")]
+    except ValueError:
+        raise ValueError(f"camera_params {camera_params!r}: must be comma-separated numbers "
+                         f"({camera_model}: {names})") from None
+    expected = len(names.split(","))
+    if len(values) != expected:
+        raise ValueError(f"camera_params {camera_params!r}: {camera_model} takes {expected} "
+                         f"values ({names}), got {len(values)}")
+
+
 def make_camera(camera: Mapping, camera_id: int | None = None) -> "pycolmap.Camera":
     """Camera dict (COLMAP model name, width, height, params) -> pycolmap.Camera (validated)."""
     try:

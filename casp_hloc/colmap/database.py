@@ -8,7 +8,7 @@ from typing import Iterable, Mapping
 import numpy as np
 import pycolmap
 
-from .cameras import to_colmap
+from .cameras import check_camera_params, to_colmap
 from .version import colmap_logging
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
@@ -60,8 +60,7 @@ def import_images(database_path: str | Path, image_dir: str | Path, image_names:
     convention). Returns {name: image_id}; raises if an image could not be imported."""
     if camera_mode not in CAMERA_MODES:
         raise ValueError(f"camera_mode must be one of {CAMERA_MODES}, got '{camera_mode}'")
-    if camera_model not in pycolmap.CameraModelId.__members__:
-        raise ValueError(f"Unknown COLMAP camera model '{camera_model}'")
+    check_camera_params(camera_model, camera_params)
     database_path = Path(database_path)
     _reset(database_path)
     pycolmap.Database.open(str(database_path)).close()

@@ -81,7 +81,9 @@ def resolve_dataset(dataset: Path | None, generate: Callable[[], Path], generato
         with timer.step("dataset"):
             dataset = generate()
     dataset = Path(dataset)
-    manifest = read_manifest(dataset) if dataset.is_dir() else None
+    if not dataset.is_dir():
+        raise FileNotFoundError(f"The {what} dataset folder does not exist: {dataset}")
+    manifest = read_manifest(dataset)
     if manifest is not None and manifest.get("generator") != generator_id:
         raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an {what} one")
     return dataset, manifest

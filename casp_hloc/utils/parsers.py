@@ -161,8 +161,21 @@ def parse_image_lists(pattern, with_intrinsics: bool = True):
     return images
 
 
+def check_pair_names(names) -> None:
+    """Refuse image names that a pairs file cannot hold (hloc splits its lines on whitespace),
+    before any work is done with them."""
+    spaced = sorted({n for n in names if any(c.isspace() for c in n)})
+    if spaced:
+        raise ValueError(f"{len(spaced)} image name(s) contain whitespace, which pairs files "
+                         "cannot hold (hloc splits their lines on whitespace): "
+                         + ", ".join(repr(n) for n in spaced[:10]) + "; rename them")
+
+
 def write_pairs(path: Path, pairs) -> Path:
-    """Write a pairs file (``name0 name1`` per line) atomically and durably (:mod:`.io`)."""
+    """Write a pairs file (``name0 name1`` per line) atomically and durably (:mod:`.io`);
+    names with whitespace are refused (:func:`check_pair_names`)."""
+    pairs = list(pairs)
+    check_pair_names({n for p in pairs for n in p})
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     io.write_text(path, "".join(f"{a} {b}\n" for a, b in pairs))
