@@ -7,10 +7,12 @@ Ground truth per scene: the covisible pairs of a COLMAP SIFT reconstruction of i
 (pairs sharing at least ``--min_shared`` 3D points; ``colmap_sift.sift_reconstruct``, made once
 into ``--outputs``), or, where that model registers under 80 % of the images, the pairs that
 exhaustive SIFT matching verified with at least ``--min_shared`` inliers (the table names the
-rule). For each k: recall = covisible pairs found among the top-k retrieval pairs
-(``casp_hloc.extract_global`` + ``casp_hloc.pairs_from_retrieval``, a pair counts in either
-direction), the number of pairs to match against exhaustive matching, and the descriptor time;
-with ``--pair_seconds`` (the measured matching time per pair of the reconstruct preset on this
+rule). For each k (``casp_hloc.extract_global`` + ``casp_hloc.pairs_from_retrieval``, a pair counts
+in either direction): precision = covisible among the retrieved pairs, recall of the k best =
+found among each image's k most covisible partners (what an ideal top-k could return), recall
+of all = covisible pairs found (bounded by the pair count where most pairs overlap), the
+number of pairs to match against exhaustive matching, and the descriptor time; with
+``--pair_seconds`` (the measured matching time per pair of the reconstruct preset on this
 machine) also the matching time of exhaustive and top-k pairs.
 """
 from __future__ import annotations
@@ -36,8 +38,9 @@ SCENES = {
 
 
 def covisible_pairs(images: Path, out: Path, min_shared: int, threads: int = 2
-                    ) -> tuple[set, int, str]:
-    """Unordered covisible pairs and the number of images the SIFT model registers. The pairs:
+                    ) -> tuple[dict, int, str]:
+    """Unordered covisible pairs ``{(a, b): shared points or inliers}`` and the number of images
+    the SIFT model registers. The pairs:
     those sharing at least ``min_shared`` 3D points of the largest SIFT model when it registers
     at least 80 % of the images; otherwise (e.g. a forward-moving street sequence where
     COLMAP's initialisation finds no wide enough pair) the pairs that exhaustive SIFT matching
@@ -56,14 +59,24 @@ def covisible_pairs(images: Path, out: Path, min_shared: int, threads: int = 2
     rec = colmap.read_model(model) if model else None
     n_reg = sum(im.registered for im in rec.images.values()) if rec is not None else 0
     if rec is None or n_reg < 0.8 * n:
-        pairs = set(colmap.verified_pairs(out / "database.db", min_shared))
+        pairs = colmap.verified_pairs(out / "database.db", min_shared)
         return pairs, n_reg, f"SIFT-verified pairs, >= {min_shared} inliers"
     seen = {im.name: set(im.point3D_ids[im.point3D_ids >= 0].tolist())
             for im in rec.images.values() if im.registered}
     names = sorted(seen)
-    pairs = {(a, b) for i, a in enumerate(names) for b in names[i + 1:]
-             if len(seen[a] & seen[b]) >= min_shared}
+    shared = {(a, b): len(seen[a] & seen[b]) for i, a in enumerate(names) for b in names[i + 1:]}
+    pairs = {p: n for p, n in shared.items() if n >= min_shared}
     return pairs, n_reg, f"SIFT model, >= {min_shared} shared points"
+
+
+def oracle_pairs(truth: dict, k: int) -> set:
+    """Each image's ``k`` most covisible partners (most shared points / inliers): the pairs an
+    ideal top-k retrieval would return (the bar that top-k can reach at all)."""
+    partners: dict[str, list] = {}
+    for (a, b), n in truth.items():
+        partners.setdefault(a, []).append((-n, b))
+        partners.setdefault(b, []).append((-n, a))
+    return {tuple(sorted((a, b))) for a, lst in partners.items() for _, b in sorted(lst)[:k]}
 
 
 def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int,
@@ -82,7 +95,10 @@ def run_scene(name: str, images: Path, out: Path, ks: list[int], min_shared: int
     for k in ks:
         got = parse_retrieval(pairs_from_retrieval.main(desc, out / f"pairs-top{k}.txt", k))
         found = {tuple(sorted((q, d))) for q, dbs in got.items() for d in dbs}
-        row["k"][k] = {"pairs": len(found), "recall": len(found & truth) / max(len(truth), 1)}
+        best = oracle_pairs(truth, k)
+        row["k"][k] = {"pairs": len(found), "recall": len(found & set(truth)) / max(len(truth), 1),
+                       "precision": len(found & set(truth)) / max(len(found), 1),
+                       "recall_best": len(found & best) / max(len(best), 1)}
     logger.info("%s: %s", name, row)
     return row
 
@@ -109,12 +125,14 @@ def main(argv=None) -> list[dict]:
     io.write_text(args.outputs / "retrieval.json", json.dumps(rows, indent=1))
     ks, t = args.k, args.pair_seconds
     print("| scene | images | covisible pairs (rule) | exhaustive pairs | "
-          + " | ".join(f"top-{k}: pairs / recall" for k in ks) + " | descriptors (s) |"
+          + " | ".join(f"top-{k}: pairs / precision / recall of the {k} best / recall of all"
+                       for k in ks) + " | descriptors (s) |"
           + ("".join([" matching exhaustive (min) |"] + [f" matching top-{k} (min) |" for k in ks])
              if t else ""))
     print("|" + "---|" * (5 + len(ks) + ((1 + len(ks)) if t else 0)))
     for r in rows:
-        cells = [f"{r['k'][k]['pairs']} / {r['k'][k]['recall']:.2f}" for k in ks]
+        cells = [f"{c['pairs']} / {c['precision']:.2f} / {c['recall_best']:.2f} / {c['recall']:.2f}"
+                 for c in (r["k"][k] for k in ks)]
         line = (f"| {r['scene']} | {r['images']} | {r['covisible_pairs']} ({r['truth']}) | "
                 f"{r['exhaustive_pairs']} | " + " | ".join(cells) + f" | {r['descriptor_s']} |")
         if t:
