@@ -106,9 +106,10 @@ confs = {
                 "triangulation": {"ignore_two_view_tracks": False}}},
         ],
         "retry_below": 0.95,
-        # an image COLMAP registers observing fewer 3D points than this is taken out of its
-        # model (and does not count for the largest-model choice): e.g. a photo of another
-        # place that the relaxed retries placed without the model's structure
+        # an image COLMAP registers observing fewer 3D points of tracks over >= 3 images than
+        # this is taken out of its model (and does not count for the largest-model choice):
+        # e.g. a photo of another place that the relaxed retries placed and then held with
+        # two-view tracks of wrong matches
         "min_image_points": 15,
         # 1 thread: the same model for the same inputs and seed, run after run (tested); with
         # more threads COLMAP's parallel parts are free to schedule work differently, and
@@ -377,8 +378,9 @@ def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
         "other_models": [{"path": str(d), **s} for d, s in models[1:]],
         "registered": registered,
         "unregistered": sorted(set(job.names) - set(registered)),
-        "left_out": {name: f"registered by COLMAP observing {n} 3D points (< min_image_points "
-                           f"{job.conf['min_image_points']}): taken out of the model"
+        "left_out": {name: f"registered by COLMAP observing {n} 3D points of tracks over >= 3 "
+                           f"images (< min_image_points {job.conf['min_image_points']}): taken "
+                           "out of the model"
                      for name, n in sorted(best_stats.get("weak_images", {}).items())},
     })
     if summary["left_out"]:

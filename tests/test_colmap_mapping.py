@@ -26,9 +26,9 @@ def test_mapping_from_exact_matches(tmp_path, data):
 
 
 def test_images_without_the_models_structure_are_taken_out(tmp_path, data):
-    """#24 item 1: an image registered observing (almost) none of the model's points is
+    """#24 item 1: an image registered without the model's multi-view structure is
     deregistered before the models are compared, and named with its point count."""
-    from casp_hloc.colmap.mapping import deregister_weak_images
+    from casp_hloc.colmap.mapping import deregister_weak_images, multiview_points
 
     _, views, tracks = data
     _, db, n2i = database_with_keypoints(tmp_path, views, tracks)
@@ -38,7 +38,11 @@ def test_images_without_the_models_structure_are_taken_out(tmp_path, data):
                                              min_image_points=1)
     assert stats["num_reg_images"] == len(views) and stats["weak_images"] == {}
     rec = colmap.Reconstruction(d)
-    counts = {rec.images[i].name: rec.images[i].num_points3D for i in rec.reg_image_ids()}
+    counts = multiview_points(rec)
+    for i in rec.reg_image_ids():  # the count: points of tracks over >= 3 of the 5 images
+        im = rec.images[i]
+        assert counts[im.name] == sum(p.has_point3D() and rec.points3D[p.point3D_id].track.length()
+                                      >= 3 for p in im.points2D) > 0
     weakest = min(counts, key=counts.get)
     assert deregister_weak_images(rec, counts[weakest] + 1) == {weakest: counts[weakest]}
     assert rec.num_reg_images() == len(views) - 1

@@ -1,4 +1,5 @@
 """utils.image: which files are images (one set for every step), network input size rule."""
+import cv2
 import numpy as np
 import pytest
 
@@ -64,3 +65,37 @@ def test_a_fifo_is_refused_as_an_image(tmp_path):
     os.mkfifo(tmp_path / "a.jpg")
     with pytest.raises(ValueError, match="not a regular file.*a.jpg"):
         read_image(tmp_path / "a.jpg")
+
+
+def _textured_jpeg(path):
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur((rng.random((240, 320, 3)) * 255).astype(np.uint8), (0, 0), 1.5)
+    assert cv2.imwrite(str(path), img, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return bytearray(path.read_bytes())
+
+
+def test_damaged_jpeg_data_is_refused(tmp_path):
+    """#24 item 12: a JPEG with a zeroed block, or truncated and closed by an appended end
+    marker, decoded without an error (libjpeg only warns)."""
+    from casp_hloc.utils.image import read_image
+
+    data = _textured_jpeg(tmp_path / "ok.jpg")
+    assert read_image(tmp_path / "ok.jpg").shape == (240, 320, 3)
+    zeroed = bytearray(data)
+    zeroed[len(data) // 2:len(data) // 2 + 512] = bytes(512)
+    (tmp_path / "zeroed.jpg").write_bytes(zeroed)
+    (tmp_path / "cut.jpg").write_bytes(data[:len(data) // 2] + b"\xff\xd9")
+    for name in ("zeroed.jpg", "cut.jpg"):
+        with pytest.raises(ValueError, match=rf"damaged JPEG data, libjpeg: 'Corrupt JPEG.*{name}"):
+            read_image(tmp_path / name)
+
+
+def test_other_stderr_text_passes_through_the_jpeg_check(capfd):
+    import os
+
+    from casp_hloc.utils.image import libjpeg_messages
+
+    with libjpeg_messages() as found:
+        os.write(2, b"Corrupt JPEG data: 3 extraneous bytes before marker 0xd9\nhello\n")
+    assert found == ["Corrupt JPEG data: 3 extraneous bytes before marker 0xd9"]
+    assert capfd.readouterr().err == "hello\n"

@@ -71,17 +71,28 @@ def _progress_callbacks(stderr_fd: int, num_images: int | None) -> Iterator[dict
         stream.close()
 
 
+def multiview_points(rec: "pycolmap.Reconstruction") -> dict[str, int]:
+    """Per registered image, the 3D points it observes whose track spans at least 3 images (all
+    its points in a model of 2 images): the structure that holds the image in its model.
+    An image registered by resection has its resection inliers among them; one kept only by
+    two-view tracks made after a doubtful registration has none."""
+    min_track = 3 if rec.num_reg_images() >= 3 else 2
+    long_tracks = {pid for pid, p in rec.points3D.items() if p.track.length() >= min_track}
+    return {rec.images[i].name: sum(1 for p in rec.images[i].points2D
+                                    if p.has_point3D() and p.point3D_id in long_tracks)
+            for i in rec.reg_image_ids()}
+
+
 def deregister_weak_images(rec: "pycolmap.Reconstruction", min_points: int) -> dict[str, int]:
-    """Deregister (in place) every registered image of ``rec`` that observes fewer than
-    ``min_points`` 3D points — e.g. one COLMAP's relaxed registration placed without the
-    model's structure, like a photo of another place — so that it neither counts as
-    registered nor makes its model the largest; returns ``{name: points it observed}``."""
-    weak = {}
+    """Deregister (in place) every registered image of ``rec`` with fewer than ``min_points``
+    :func:`multiview_points` — e.g. a photo of another place that COLMAP's relaxed
+    registration placed and then held with two-view tracks of wrong matches — so that it
+    neither counts as registered nor makes its model the largest; returns
+    ``{name: its multi-view points}``."""
+    weak = {n: c for n, c in multiview_points(rec).items() if c < min_points}
     for image_id in list(rec.reg_image_ids()):
-        image = rec.images[image_id]
-        if image.num_points3D < min_points:
-            weak[image.name] = int(image.num_points3D)
-            rec.deregister_frame(image.frame_id)
+        if rec.images[image_id].name in weak:
+            rec.deregister_frame(rec.images[image_id].frame_id)
     return weak
 
 

@@ -5,7 +5,12 @@ Pixel centres are at integer coordinates (see :mod:`casp_hloc.utils.pixels`).
 """
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -46,7 +51,14 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
         raise ValueError(f"Cannot read image (truncated JPEG: the end-of-image marker is "
                          f"missing): {path}")
     mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
-    image = cv2.imdecode(data, mode | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
+    if data[:3].tobytes() == _JPEG_SOI:
+        with libjpeg_messages() as messages:  # libjpeg reports damage only as warnings
+            image = cv2.imdecode(data, mode | cv2.IMREAD_IGNORE_ORIENTATION)
+        if messages:
+            raise ValueError(f"Cannot read image (damaged JPEG data, libjpeg: "
+                             f"{messages[0]!r}; re-save or replace the file): {path}")
+    else:
+        image = cv2.imdecode(data, mode | cv2.IMREAD_IGNORE_ORIENTATION) if data.size else None
     if image is None:
         raise ValueError(f"Cannot read image (corrupt or unsupported format): {path}")
     if not grayscale:
@@ -55,6 +67,33 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
 
 
 _JPEG_SOI = b"\xff\xd8\xff"
+_LIBJPEG_DAMAGE = ("Corrupt JPEG data", "Premature end of JPEG file", "Invalid JPEG file",
+                   "Bogus", "Huffman", "Not a JPEG file")
+
+
+@contextlib.contextmanager
+def libjpeg_messages() -> Iterator[list[str]]:
+    """Collect the damage warnings libjpeg writes to the process's stderr (fd 2) while the
+    block runs (OpenCV decodes a damaged JPEG, e.g. with a zeroed block or a truncated scan
+    closed by an end marker, with only such a warning); any other text written meanwhile is
+    passed on to stderr unchanged."""
+    found: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as capture:
+        os.dup2(capture.fileno(), 2)
+        try:
+            yield found
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            capture.seek(0)
+            text = capture.read().decode("utf-8", "replace")
+        other = []
+        for line in text.splitlines():
+            (found if any(k in line for k in _LIBJPEG_DAMAGE) else other).append(line)
+        if other:
+            sys.stderr.write("\n".join(other) + "\n")
 
 
 def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95, rgb: bool = False
