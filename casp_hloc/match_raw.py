@@ -21,6 +21,7 @@ from .matchers import CasPMatcher
 from .matchers.casp import Preprocessor
 from .utils.distributed import Dist
 from .utils.image import read_image
+from .utils.parsers import shown
 from .utils.raw_matches import RawStore
 from .utils.workers import iterate
 
@@ -76,9 +77,9 @@ def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: 
     the missing images, then the unreadable ones."""
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
-        shown = "\n  ".join(missing[:50]) + ("\n  ..." if len(missing) > 50 else "")
+        shown_names = "\n  ".join(shown(n) for n in missing[:50]) + ("\n  ..." if len(missing) > 50 else "")
         raise FileNotFoundError(f"{len(missing)} image(s) of the pairs are missing in "
-                                f"{image_dir}:\n  {shown}")
+                                f"{image_dir}:\n  {shown_names}")
     mine = list(names)[dist.rank::dist.world]
     found = {}
     for name, value in tqdm(iterate(_SizeDataset(mine, image_dir), num_workers, _PRELOAD),

@@ -34,7 +34,7 @@ from .conf import merge, parse_overrides
 from .utils import h5, records
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 from .utils.image import list_images, read_image
-from .utils.parsers import parse_image_list, parse_pairs
+from .utils.parsers import parse_image_list, parse_pairs, shown
 
 logger = logging.getLogger("casp_hloc")
 
@@ -96,7 +96,7 @@ def main(image_dir: Path, features: Path, matches: Path, pairs: Path | None = No
     names = sorted({n for p in pair_list for n in p})
     for n in names:
         if not (images / n).is_file():
-            raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
+            raise FileNotFoundError(f"Image {shown(n)} does not exist in {images}")
     record = {"step": "casp_hloc.match_sift", "conf": conf}
     for path in (features, matches):
         if path.exists():

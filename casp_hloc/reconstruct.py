@@ -54,7 +54,7 @@ from .sfm_pairs import pairs_for_images, retrieval_pairs
 from .triangulation import import_features_and_matches, mark_running, move_model
 from .utils import records, viz
 from .utils.image import list_images
-from .utils.parsers import check_pair_names, parse_image_list, parse_pairs, write_pairs
+from .utils.parsers import check_pair_names, parse_image_list, parse_pairs, shown, write_pairs
 from .utils.cli import add_image_dir, parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -240,7 +240,7 @@ def _image_names(images: Path, image_list, features: Path | None,
         names = parse_image_list(image_list, with_intrinsics=False)
     for n in names:
         if not (images / n).is_file():
-            raise FileNotFoundError(f"Image '{n}' does not exist in {images}")
+            raise FileNotFoundError(f"Image {shown(n)} does not exist in {images}")
     if len(names) < 2:
         raise ValueError(f"Reconstruction needs at least 2 images, found {len(names)} in {images}")
     check_pair_names(names)  # its pairs file could not hold them

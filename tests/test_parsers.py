@@ -95,3 +95,11 @@ def test_a_fifo_is_refused_not_read(tmp_path):
     os.mkfifo(fifo)
     with pytest.raises(ValueError, match="not a regular file"):
         parse_pairs(fifo)
+
+
+def test_invisible_characters_in_names_are_shown_escaped():
+    """#24 item 14: names with a byte-order mark or a zero-width space were printed raw."""
+    from casp_hloc.utils.parsers import shown
+
+    assert shown("db/a.jpg") == "db/a.jpg" and shown("café.jpg") == "café.jpg"
+    assert shown("a\u200b.jpg") == "'a\\u200b.jpg'" and shown("\ufeffa.jpg") == "'\\ufeffa.jpg'"

@@ -60,7 +60,7 @@ def check_layout(dataset: Path) -> dict:
     malformed file or folder. An empty query list (e.g. a custom dataset without night
     queries) is allowed (its count is 0); both empty is an error. A reference model without
     3D points is allowed: the pipeline then pairs the database images from their poses."""
-    from ..utils.parsers import parse_image_list
+    from ..utils.parsers import parse_image_list, shown
 
     dataset = Path(dataset)
     if not dataset.is_dir():
@@ -106,7 +106,7 @@ def check_layout(dataset: Path) -> dict:
     missing = [n for lst in lists.values() for n, _ in lst if not (images / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} query image(s) of the query lists are missing in "
-                                f"{images}, e.g. " + ", ".join(missing[:5]))
+                                f"{images}, e.g. " + ", ".join(shown(n) for n in missing[:5]))
     return {"images": images, "model": model, "queries": queries,
             "num_queries": {k: len(v) for k, v in lists.items()},
             "num_points3D": _num_points3D(model)}

@@ -48,7 +48,7 @@ from .. import (localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_p
                viz_3d)
 from ..conf import merge
 from ..datasets import aachen as aachen_ds, mini_aachen
-from ..utils.parsers import parse_image_list, parse_pairs, write_pairs
+from ..utils.parsers import parse_image_list, parse_pairs, shown, write_pairs
 from . import common
 from .common import (StepTimer, add_common_arguments, check_run_record, check_single_process, finish,
                      pipeline_cli)
@@ -150,7 +150,7 @@ def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict
     missing = [n for n in names if not (layout["images"] / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} image(s) named in {query_pairs} are missing in "
-                                f"{layout['images']}, e.g. " + ", ".join(missing[:5]))
+                                f"{layout['images']}, e.g. " + ", ".join(shown(n) for n in missing[:5]))
     return layout, queries, Path(query_pairs)
 
 

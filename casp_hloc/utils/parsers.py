@@ -161,6 +161,12 @@ def parse_image_lists(pattern, with_intrinsics: bool = True):
     return images
 
 
+def shown(name: str) -> str:
+    """An image name as error messages print it: as is, or escaped (``ascii``) when it holds
+    characters that would not show (a byte-order mark, a zero-width space, control codes)."""
+    return name if name.isprintable() else ascii(name)
+
+
 def check_pair_names(names) -> None:
     """Refuse image names that a pairs file cannot hold (hloc splits its lines on whitespace),
     before any work is done with them."""
