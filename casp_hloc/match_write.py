@@ -8,6 +8,7 @@ The free space is checked first; any write error leaves the outputs and the raw 
 from __future__ import annotations
 
 import hashlib
+import errno
 import json
 import logging
 import os
@@ -43,7 +44,13 @@ def write(job: MatchJob, store: RawStore) -> None:
     need = _space_needed(job, index, outputs.copies)
     _check_space(job, need)
     stats = outputs.merge(provenance, need)
-    io.commit(job.journal, [(outputs.tmp_f, job.features), (outputs.tmp_m, job.matches)])
+    try:
+        io.commit(job.journal, [(outputs.tmp_f, job.features), (outputs.tmp_m, job.matches)])
+    except OSError:
+        if not job.journal.exists():  # the journal never made it: nothing was replaced
+            outputs.tmp_f.unlink(missing_ok=True)
+            outputs.tmp_m.unlink(missing_ok=True)
+        raise
     kps = np.array(list(stats["keypoints"].values()))
     # the files as they now are (an extended file holds more than this run's pairs and images)
     num_images, num_pairs = len(h5.list_h5_names(job.features)), len(h5.list_h5_names(job.matches))
@@ -197,10 +204,17 @@ class _Outputs:
         # h5.open_h5 names the file it could not open: the cause holds the system's reason
         cause = err.__cause__ if isinstance(err.__cause__, OSError) else err
         code = getattr(cause, "errno", None)
+        free = io.free_bytes(self.job.matches.parent)
+        # HDF5 reports a full disk in its own words (e.g. "Disable slist on flush dest failure
+        # failed"), the system's errno only deep inside the text, if at all
+        if code is None and ("errno = 28" in str(cause) or free < need):
+            code = errno.ENOSPC
         detail = os.strerror(code) if code else str(cause).split("\n")[0].split(" (")[0]
         matches = self.job.matches
-        return OSError(f"Writing {self.current} failed: {detail} "
-                       f"({io.human_bytes(io.free_bytes(matches.parent))} free in "
-                       f"{matches.parent}, about {io.human_bytes(need)} needed). The outputs are "
-                       f"unchanged; the raw matches in {self.job.raw_dir} are kept: fix the cause "
-                       "and rerun.")
+        error = OSError(f"Writing {self.current} failed: {detail} "
+                        f"({io.human_bytes(free)} free in "
+                        f"{matches.parent}, about {io.human_bytes(need)} needed). The outputs are "
+                        f"unchanged; the raw matches in {self.job.raw_dir} are kept: fix the cause "
+                        "and rerun.")
+        error.errno = code  # the message stays as written; the code tells a full disk
+        return error

@@ -20,7 +20,10 @@ Every function accepts either a path (the file is opened and closed) or an open 
 from __future__ import annotations
 
 import contextlib
+import gc
+import io as io_text
 import json
+import sys
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping, Sequence
 
@@ -59,8 +62,31 @@ def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
         raise OSError(f"Cannot open h5 file {path} (mode {mode!r}): {err}") from err
     try:
         yield handle
-    finally:
+    except BaseException:
+        _close_quietly(handle)
+        raise
+    try:
         handle.close()
+    except BaseException:
+        _close_quietly(handle)
+        raise
+
+
+def _close_quietly(handle: h5py.File) -> None:
+    """Close a file whose writes may have failed (e.g. a full disk) without h5py's reports:
+    each of its objects that cannot be released prints a traceback and "Exception ignored in
+    ObjectID.__dealloc__" to stderr; the caller raises one error naming the file instead."""
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        with contextlib.redirect_stderr(io_text.StringIO()):
+            try:
+                handle.close()
+            except Exception:  # noqa: BLE001 - the error that matters is being raised
+                pass
+            gc.collect()
+    finally:
+        sys.unraisablehook = previous
 
 
 def _file_name(hfile) -> str:

@@ -64,15 +64,24 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     """Atomically and durably replace ``path`` with ``data``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_name(path)
+    tmp = None
     try:
+        tmp = _temp_name(path)
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         replace(tmp, path)
+    except OSError as err:
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+        if err.errno is None or str(path) in str(err):
+            raise
+        raise OSError(err.errno, f"Writing {path} failed: {err.strerror} "
+                      f"({human_bytes(free_bytes(path.parent))} free in {path.parent})") from err
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise
     return path
 
@@ -262,9 +271,14 @@ class OutputLock:
                     if same:
                         break
                     os.close(fd)  # removed by its previous owner meanwhile: lock the new one
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-                self._held.append((lock, fd))
+                self._held.append((lock, fd))  # held from here: release() removes it
+                try:
+                    os.ftruncate(fd, 0)
+                    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+                except OSError as err:
+                    raise OSError(err.errno, f"Writing the lock file {lock} failed: "
+                                  f"{err.strerror} ({human_bytes(free_bytes(lock.parent))} "
+                                  f"free in {lock.parent})") from None
         except BaseException:
             self.release()
             raise
