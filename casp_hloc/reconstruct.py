@@ -109,8 +109,9 @@ confs = {
         # an image COLMAP registers observing fewer 3D points of tracks over >= 3 images than
         # this is taken out of its model (and does not count for the largest-model choice):
         # e.g. a photo of another place that the relaxed retries placed and then held with
-        # two-view tracks of wrong matches
-        "min_image_points": 15,
+        # two-view tracks of wrong matches (measured: such a photo 0, the real sacre_coeur
+        # photos 24-287, the fountain-P11 ones 1758-2277)
+        "min_image_points": 10,
         # 1 thread: the same model for the same inputs and seed, run after run (tested); with
         # more threads COLMAP's parallel parts are free to schedule work differently, and
         # repeatability is not guaranteed
