@@ -167,6 +167,34 @@ def test_raw_store_cuts_partial_record(tmp_path):
         RawStore(tmp_path / "raw", "other")
 
 
+def test_raw_store_short_writes_and_a_full_disk(tmp_path, monkeypatch):
+    """A nearly full disk takes part of a write (the rest must follow, not be lost) or refuses
+    it: the error names the raw file (#24 item 14: was a bare "[Errno 28]")."""
+    import errno
+    import os
+
+    kp = np.arange(6, dtype=np.float32).reshape(3, 2)
+    store = RawStore(tmp_path / "a", "fp").open_writer(0)
+    store.append("a", "b", kp, kp + 1, np.ones(3), (1, 1), (2, 2))
+    store.close()
+    real = os.write
+    monkeypatch.setattr(os, "write", lambda fd, data: real(fd, bytes(data[:5])))  # 5 at a time
+    store = RawStore(tmp_path / "b", "fp").open_writer(0)
+    store.append("a", "b", kp, kp + 1, np.ones(3), (1, 1), (2, 2))
+    store.close()
+    part = "part-00000.bin"
+    assert (tmp_path / "b" / part).read_bytes() == (tmp_path / "a" / part).read_bytes()
+
+    def full(fd, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", full)
+    store = RawStore(tmp_path / "c", "fp").open_writer(0)
+    with pytest.raises(OSError, match=r"Writing the raw matches .*part-00000.bin failed: No space"):
+        store.append("a", "b", kp, kp + 1, np.ones(3), (1, 1), (2, 2))
+    store.close()
+
+
 def test_missing_unreadable_and_empty_inputs(tmp_path):
     images = tmp_path / "images"
     write_images(images)

@@ -140,7 +140,7 @@ class RawStore:
             logger.warning("Cutting an incomplete record (interrupted run) off %s", path)
             os.ftruncate(fd, good)
         os.lseek(fd, good, os.SEEK_SET)
-        self._writer = fd
+        self._writer, self._writer_path = fd, path
         return self
 
     def append(self, name0: str, name1: str, keypoints0: np.ndarray, keypoints1: np.ndarray,
@@ -157,11 +157,26 @@ class RawStore:
         payload = kp0.tobytes() + kp1.tobytes() + sc.tobytes()
         blob = (_HEAD.pack(MAGIC, len(header), len(payload)) + header + payload
                 + _CRC.pack(zlib.crc32(header + payload)))
-        os.write(self._writer, blob)
+        view = memoryview(blob)
+        try:
+            while view:  # a nearly full disk may take part of a write
+                view = view[os.write(self._writer, view):]
+        except OSError as err:
+            raise self._write_error(err) from None
 
     def commit(self) -> None:
         """Make the records appended so far durable (called once per batch)."""
-        os.fsync(self._writer)
+        try:
+            os.fsync(self._writer)
+        except OSError as err:
+            raise self._write_error(err) from None
+
+    def _write_error(self, err: OSError) -> OSError:
+        """The failed write named (the records committed before stay; a rerun resumes)."""
+        folder = self._writer_path.parent
+        return OSError(err.errno, f"Writing the raw matches {self._writer_path} failed: "
+                       f"{err.strerror} ({io.human_bytes(io.free_bytes(folder))} free in {folder}); the "
+                       "pairs committed before are kept, a rerun resumes")
 
     def close(self) -> None:
         if self._writer is not None:
