@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -56,6 +56,7 @@ class MatchJob:
     fingerprint: str             # of everything that changes the results
     overwrite: bool              # replace raw results / outputs of another conf
     dist: Dist                   # this process's rank in the run
+    digests: Mapping[str, str] = field(default_factory=dict)  # image file SHA-1s (recorded)
 
     @property
     def swapped(self) -> list[bool]:

@@ -164,6 +164,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             names = sorted({n for p in todo for n in p})
             sizes = match_raw.image_sizes(names, image_dir, dist, int(conf["num_workers"])) \
                 if todo else {}
+            digests = match_raw.image_digests(names, image_dir) if todo else {}
             cpu.configure_main_threads(conf["num_threads"])
             matcher = _build_matcher(weights, dist.device(), conf["model"])
             conf_fp = fingerprint({"matcher": matcher.fingerprint, "merge": conf["merge"],
@@ -172,7 +173,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             check_provenance(matches, conf_fp, overwrite)
             if todo:
                 run(_plan(conf, todo, sizes, image_dir, features, matches, features_ref,
-                          max_kps, conf_fp, overwrite, dist), matcher)
+                          max_kps, conf_fp, overwrite, dist, digests), matcher)
             else:
                 logger.info("Nothing to match: all pairs are in %s", matches)
                 if dist.rank == 0 and raw_dir.exists() and not conf["keep_raw"]:
@@ -213,7 +214,8 @@ def check_conf(conf: dict, max_kps) -> None:
 
 
 def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, matches: Path,
-          features_ref, max_kps: int | None, conf_fp: str, overwrite: bool, dist: Dist) -> MatchJob:
+          features_ref, max_kps: int | None, conf_fp: str, overwrite: bool, dist: Dist,
+          digests: dict | None = None) -> MatchJob:
     """The job of matching ``todo``: which images keep their keypoints (fixed), which grow
     (``extend_keypoints``), which get new ones, and whether the outputs are extended."""
     names = {n for p in todo for n in p}
@@ -229,9 +231,13 @@ def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, 
                         len(kept), features)
     fixed = h5.find_features(ref_paths(features_ref), names)
     own = h5.find_features([existing], names - set(fixed) - renewed) if existing else {}
-    check_same_images(sizes, fixed, features_ref, "recompute the reference features")
-    check_same_images(sizes, own, features, "write new outputs, or --overwrite when no other "
-                      "stored pair uses them")
+    digests = digests or {}
+    for path in ref_paths(features_ref):
+        check_same_images(sizes, digests, fixed, path,
+                          "recompute the reference features")
+    if existing is not None:
+        check_same_images(sizes, digests, own, existing, "write new outputs, or --overwrite when "
+                          "no other stored pair uses them")
     grown = own if conf["extend_keypoints"] else {}
     if not conf["extend_keypoints"]:
         fixed = {**fixed, **own}
@@ -241,21 +247,29 @@ def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, 
         image_dir=image_dir, features=features, matches=matches, existing=existing,
         registry=registry_after(existing, features, matches), raw_dir=_raw_dir(matches),
         journal=_raw_dir(matches) / "commit.json", conf=conf, max_kps=max_kps,
-        fingerprint=conf_fp, overwrite=overwrite, dist=dist)
+        fingerprint=conf_fp, overwrite=overwrite, dist=dist, digests=digests)
 
 
-def check_same_images(sizes: dict, stored: dict, source, fix: str) -> None:
-    """Refuse images whose size differs from the ``image_size`` stored with their keypoints in
-    ``source`` (the file was replaced, e.g. by a resized copy): new matches would mix two
-    coordinate frames in one keypoint set."""
-    changed = [(n, tuple(v[2]), sizes[n]) for n, v in sorted(stored.items())
-               if v[2] is not None and n in sizes and tuple(v[2]) != tuple(sizes[n])]
+def check_same_images(sizes: dict, digests: dict, stored: dict, source: Path, fix: str) -> None:
+    """Refuse images of ``stored`` (name -> (keypoints, scores, size) found in ``source``) whose
+    file changed since their keypoints were stored there: another size than the stored
+    ``image_size`` (e.g. a resized copy), or another SHA-1 than the recorded one (files written
+    by other tools record none). New matches would mix two images in one keypoint set."""
+    changed = []
+    with h5.open_h5(source) as hfile:
+        for name, (_, _, size) in sorted(stored.items()):
+            if name not in hfile or name not in sizes:
+                continue  # found in another reference file
+            was = h5.read_image_digest(hfile, name)
+            if size is not None and tuple(size) != tuple(sizes[name]):
+                changed.append(f"{name}: {sizes[name][0]}x{sizes[name][1]} now, "
+                               f"{size[0]}x{size[1]} then")
+            elif was is not None and name in digests and digests[name] != was:
+                changed.append(f"{name}: another file of the same size (SHA-1 {digests[name][:12]}"
+                               f" now, {was[:12]} then)")
     if changed:
-        name, was, now = changed[0]
-        raise ValueError(
-            f"{len(changed)} image(s) changed since their keypoints were stored in {source}, "
-            f"e.g. {name}: {now[0]}x{now[1]} now, {was[0]}x{was[1]} then. Restore the images, "
-            f"or {fix}.")
+        raise ValueError(f"{len(changed)} image(s) changed since their keypoints were stored in "
+                         f"{source}, e.g. {changed[0]}. Restore the images, or {fix}.")
 
 
 def _raw_dir(matches: Path) -> Path:

@@ -8,6 +8,7 @@ Under torchrun every rank matches its share of the batches into its own log of t
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from pathlib import Path
@@ -94,6 +95,19 @@ def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: 
         raise ValueError(f"{len(bad)} image(s) cannot be read:\n  " +
                          "\n  ".join(f"{v}" for v in list(bad.values())[:50]))
     return {n: tuple(merged[n]) for n in names}
+
+
+def image_digests(names: Sequence[str], image_dir: Path) -> dict[str, str]:
+    """SHA-1 (hex) of each image file: recorded with its keypoints, so that an image replaced
+    under its name is noticed when outputs are extended."""
+    out = {}
+    for name in names:
+        digest = hashlib.sha1()
+        with open(image_dir / name, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                digest.update(block)
+        out[name] = digest.hexdigest()
+    return out
 
 
 def make_batches(pairs: Sequence[Pair], sizes, batch_size: int) -> list[list[int]]:

@@ -194,7 +194,8 @@ class _Outputs:
             size = job.sizes[name]
         if kp_scores is None:
             kp_scores = np.ones(len(kpts), np.float32)
-        h5.write_features(self.ff, name, kpts, kp_scores, size)
+        h5.write_features(self.ff, name, kpts, kp_scores, size,
+                          image_digest=job.digests.get(name))
 
     def write_matches(self, a: str, b: str, m0, s0) -> None:
         self.current = self.tmp_m

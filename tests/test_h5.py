@@ -194,3 +194,12 @@ def test_stored_pairs_features_and_padding_of_grown_images(tmp_path):
     found = h5.find_features([feats, other], {"db/1.jpg", "q.jpg", "none.jpg"})
     assert sorted(found) == ["db/1.jpg", "q.jpg"] and len(found["db/1.jpg"][0]) == 2  # first wins
     assert found["q.jpg"][2] == (5, 5)
+
+
+def test_image_digest_is_recorded_with_the_keypoints(tmp_path):
+    path = tmp_path / "f.h5"
+    h5.write_features(path, "a.jpg", np.zeros((2, 2)), np.ones(2), (4, 4), image_digest="ab12")
+    h5.write_features(path, "b.jpg", np.zeros((2, 2)), np.ones(2), (4, 4))
+    assert h5.read_image_digest(path, "a.jpg") == "ab12"
+    assert h5.read_image_digest(path, "b.jpg") is None and h5.read_image_digest(path, "c") is None
+    assert sorted(hloc_list_names(path)) == ["a.jpg", "b.jpg"]  # hloc's reader ignores it

@@ -539,6 +539,7 @@ def test_an_image_replaced_by_a_resized_copy_is_refused(tmp_path):
     f1, m1 = match_pairs.main(small_conf(), tmp_path / "p1.txt", tmp_path / "images",
                               tmp_path / "run", weights="random")
     before = f1.read_bytes(), m1.read_bytes()
+    original = (tmp_path / "images" / "a.jpg").read_bytes()
     img = cv2.imread(str(tmp_path / "images" / "a.jpg"))
     cv2.imwrite(str(tmp_path / "images" / "a.jpg"), img[::2, ::2])
     for conf in (small_conf(), small_conf(extend_keypoints=True)):
@@ -550,6 +551,16 @@ def test_an_image_replaced_by_a_resized_copy_is_refused(tmp_path):
     with pytest.raises(ValueError, match="recompute the reference features"):  # as a reference
         match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images",
                          tmp_path / "loc", features_ref=f1, weights="random")
+    # a replacement of the same size: the image file's SHA-1 recorded with its keypoints
+    cv2.imwrite(str(tmp_path / "images" / "a.jpg"), cv2.flip(img, 1))
+    assert h5.read_image_digest(f1, "a.jpg") is not None
+    with pytest.raises(ValueError, match=r"a.jpg: another file of the same size \(SHA-1"):
+        match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images", tmp_path / "run",
+                         weights="random")
+    (tmp_path / "images" / "a.jpg").write_bytes(original)  # restored: the extension runs
+    match_pairs.main(small_conf(), tmp_path / "p2.txt", tmp_path / "images", tmp_path / "run",
+                     weights="random")
+    assert h5.read_image_digest(f1, "sub/c.png") is not None
 
 
 @pytest.mark.slow

@@ -30,3 +30,16 @@ def test_image_sizes_list_missing_then_unreadable_images(tmp_path, monkeypatch):
     (tmp_path / "bad.png").write_bytes(b"no image")
     with pytest.raises(ValueError, match=r"1 image\(s\) cannot be read:\n  .*bad.png"):
         image_sizes(["a.png", "bad.png"], tmp_path, Dist(), 0)
+
+
+def test_image_digests_are_the_files_sha1(tmp_path):
+    import hashlib
+
+    from casp_hloc.match_raw import image_digests
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.png").write_bytes(b"one")
+    (tmp_path / "sub" / "b.png").write_bytes(b"two" * 500000)
+    assert image_digests(["a.png", "sub/b.png"], tmp_path) == {
+        "a.png": hashlib.sha1(b"one").hexdigest(),
+        "sub/b.png": hashlib.sha1(b"two" * 500000).hexdigest()}

@@ -33,6 +33,7 @@ import numpy as np
 from . import io
 
 KEYPOINTS = "keypoints"
+IMAGE_DIGEST = "image_sha1"  # group attribute: SHA-1 of the image file the keypoints came from
 SCORES = "scores"
 IMAGE_SIZE = "image_size"
 MATCHES0 = "matches0"
@@ -207,11 +208,14 @@ def _replace_group(hfile: h5py.File, name: str) -> h5py.Group:
 
 
 def write_features(path, name: str, keypoints: np.ndarray, scores: np.ndarray,
-                   image_size: tuple[int, int], uncertainty: float | None = None) -> None:
+                   image_size: tuple[int, int], uncertainty: float | None = None,
+                   image_digest: str | None = None) -> None:
     """Write (overwrite) the group of image ``name``.
 
     ``keypoints`` (K, 2) are x, y in original-image pixels with pixel centres at integers (hloc);
-    stored float32. ``scores`` (K,) float32. ``image_size`` = (width, height).
+    stored float32. ``scores`` (K,) float32. ``image_size`` = (width, height). ``image_digest``
+    (the image file's SHA-1, hex) is stored as the group attribute ``image_sha1`` (hloc's readers
+    ignore it).
     """
     keypoints = np.asarray(keypoints)
     scores = np.asarray(scores)
@@ -231,6 +235,18 @@ def write_features(path, name: str, keypoints: np.ndarray, scores: np.ndarray,
             dset.attrs["uncertainty"] = float(uncertainty)
         group.create_dataset(SCORES, data=scores.astype(np.float32, copy=False))
         group.create_dataset(IMAGE_SIZE, data=size)
+        if image_digest is not None:
+            group.attrs[IMAGE_DIGEST] = str(image_digest)
+
+
+def read_image_digest(path, name: str) -> str | None:
+    """The image file's SHA-1 stored with the keypoints of ``name`` (None when not recorded)."""
+    with open_h5(path) as hfile:
+        group = hfile.get(name)
+        if not isinstance(group, h5py.Group):
+            return None
+        value = group.attrs.get(IMAGE_DIGEST)
+    return None if value is None else str(value)
 
 
 def has_keypoints(path, name: str) -> bool:
