@@ -316,42 +316,53 @@ def test_disk_full_is_one_clear_error(tmp_path, monkeypatch):
     assert len(get_matches(m, "a.jpg", "b.jpg")[0]) > 0
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or not sys.platform.startswith("linux"),
-                    reason="mounts a tmpfs (root only)")
-def test_real_enospc_during_the_merge_is_one_clear_error(tmp_path):
-    images = tmp_path / "images"
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MB tmpfs holding finished raw matches of P1 + P2 (keep_raw) and no outputs, and
+    ``merge(free_bytes)``: fill the disk to leave that much free and run the match_pairs CLI on
+    it with the free-space estimate fooled, so that the writes themselves hit ENOSPC."""
+    if os.geteuid() != 0 or not sys.platform.startswith("linux"):
+        pytest.skip("mounts a tmpfs (root only)")
+    images, pairs, disk = tmp_path / "images", tmp_path / "pairs.txt", tmp_path / "disk"
     write_images(images)
-    pairs = tmp_path / "pairs.txt"
     pairs.write_text(P1 + P2)
-    disk = tmp_path / "disk"
     disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(disk)],
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)],
                       capture_output=True).returncode != 0:
         pytest.skip("cannot mount a tmpfs here")
-    try:
-        out = disk / "o"
-        match_pairs.main(small_conf(keep_raw=True), pairs, images, out, weights="random")
+    out = disk / "o"
+    code = ("import shutil, sys; real = shutil.disk_usage; "
+            "shutil.disk_usage = lambda p: real(p)._replace(free=1 << 40); "
+            "from casp_hloc.utils import cli; from casp_hloc import match_pairs; "
+            "cli.run(match_pairs._cli_main, sys.argv[1:])")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+
+    def merge(free: int) -> subprocess.CompletedProcess:
         for p in out.glob("*.h5"):
             p.unlink()
-        free = shutil.disk_usage(disk).free  # leave a few KB: less than the outputs need
-        (disk / "filler").write_bytes(b"\0" * max(0, free - 3 * 4096))
-        # the free-space estimate is fooled, so the writes themselves hit ENOSPC
-        code = ("import shutil, sys; real = shutil.disk_usage; "
-                "shutil.disk_usage = lambda p: real(p)._replace(free=1 << 40); "
-                "from casp_hloc.utils import cli; from casp_hloc import match_pairs; "
-                "cli.run(match_pairs._cli_main, sys.argv[1:])")
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
-        proc = subprocess.run([sys.executable, "-c", code, "--image_dir", str(images), "--pairs",
-                               str(pairs), "--export_dir", str(out), "--weights", "random",
-                               *OVERRIDES, "num_workers=0", "keep_raw=True"],
+        (disk / "filler").unlink(missing_ok=True)
+        (disk / "filler").write_bytes(bytes(max(0, shutil.disk_usage(disk).free - free)))
+        return subprocess.run([sys.executable, "-c", code, "--image_dir", str(images),
+                               "--pairs", str(pairs), "--export_dir", str(out), "--weights",
+                               "random", *OVERRIDES, "num_workers=0", "keep_raw=True"],
                               capture_output=True, text=True, env=env, timeout=300)
-        assert proc.returncode == 1, proc.stderr[-2000:]
-        last = proc.stderr.strip().splitlines()[-1]
-        assert last.startswith("error: Writing ") and "No space left" in last, last
-        assert "Traceback" not in proc.stderr
-        assert not list(out.glob("*.h5")) and not list(out.glob("*.tmp"))
+
+    try:
+        match_pairs.main(small_conf(keep_raw=True), pairs, images, out, weights="random")
+        need = sum(p.stat().st_size for p in out.glob("*.h5"))
+        yield out, need, merge
     finally:
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_real_enospc_during_the_merge_is_one_clear_error(small_disk):
+    out, need, merge = small_disk
+    proc = merge(3 * 4096)  # a few KB: less than the outputs need
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: Writing ") and "No space left" in last, last
+    assert "Traceback" not in proc.stderr
+    assert not list(out.glob("*.h5")) and not list(out.glob("*.tmp"))
 
 
 def test_truncated_jpeg_is_refused(tmp_path):
@@ -564,50 +575,24 @@ def test_an_image_replaced_by_a_resized_copy_is_refused(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_full_disk_at_every_point_of_the_merge_is_one_clear_error(tmp_path):
+def test_a_full_disk_at_every_point_of_the_merge_is_one_clear_error(small_disk):
     """#24 item 8: with a few KB free, the merge ended in a segfault (rc 139, libhdf5 crashing
     at shutdown on a file whose write failed), a bare "[Errno 28]", or .tmp / .lock files left.
     Every amount of free space from none to more than the outputs need: exit 1 with one
     ``error:`` line naming a file, or success; nothing of ours left behind."""
-    images = tmp_path / "images"
-    write_images(images)
-    pairs = tmp_path / "pairs.txt"
-    pairs.write_text(P1 + P2)
-    disk = tmp_path / "disk"
-    disk.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)],
-                      capture_output=True).returncode != 0:
-        pytest.skip("cannot mount a tmpfs here")
-    try:
-        out = disk / "o"
-        match_pairs.main(small_conf(keep_raw=True), pairs, images, out, weights="random")
-        need = sum(p.stat().st_size for p in out.glob("*.h5"))
-        before = {p.name for p in out.iterdir()} - {p.name for p in out.glob("*.h5")}
-        code = ("import shutil, sys; real = shutil.disk_usage; "  # defeat the space estimate
-                "shutil.disk_usage = lambda p: real(p)._replace(free=1 << 40); "
-                "from casp_hloc.utils import cli; from casp_hloc import match_pairs; "
-                "cli.run(match_pairs._cli_main, sys.argv[1:])")
-        env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-        outcomes = set()
-        for keep in range(0, need + 48 * 1024, 3 * 1024):
-            for p in out.glob("*.h5"):
-                p.unlink()
-            (disk / "filler").unlink(missing_ok=True)
-            (disk / "filler").write_bytes(bytes(max(0, shutil.disk_usage(disk).free - keep)))
-            proc = subprocess.run([sys.executable, "-c", code, "--image_dir", str(images),
-                                   "--pairs", str(pairs), "--export_dir", str(out), "--weights",
-                                   "random", *OVERRIDES, "num_workers=0", "keep_raw=True"],
-                                  capture_output=True, text=True, env=env, timeout=300)
-            left = {p.name for p in out.iterdir()} - before - {p.name for p in out.glob("*.h5")}
-            assert proc.returncode in (0, 1), (keep, proc.returncode, proc.stderr[-1500:])
-            assert not left, (keep, left)
-            if proc.returncode == 1:
-                last = proc.stderr.strip().splitlines()[-1]
-                assert last.startswith("error: ") and str(out) in last, (keep, last)
-                # no traceback of ours (h5py itself may report objects it cannot release)
-                assert "casp_hloc/" not in proc.stderr and "Traceback" not in last, keep
-                assert not list(out.glob("*.h5")), keep  # outputs unchanged (none before)
-            outcomes.add(proc.returncode)
-        assert outcomes == {0, 1}  # the sweep reached both ends
-    finally:
-        subprocess.run(["umount", str(disk)], check=False)
+    out, need, merge = small_disk
+    before = {p.name for p in out.iterdir()} - {p.name for p in out.glob("*.h5")}
+    outcomes = set()
+    for keep in range(0, need + 48 * 1024, 3 * 1024):
+        proc = merge(keep)
+        left = {p.name for p in out.iterdir()} - before - {p.name for p in out.glob("*.h5")}
+        assert proc.returncode in (0, 1), (keep, proc.returncode, proc.stderr[-1500:])
+        assert not left, (keep, left)
+        if proc.returncode == 1:
+            last = proc.stderr.strip().splitlines()[-1]
+            assert last.startswith("error: ") and str(out) in last, (keep, last)
+            # no traceback of ours (h5py itself may report objects it cannot release)
+            assert "casp_hloc/" not in proc.stderr and "Traceback" not in last, keep
+            assert not list(out.glob("*.h5")), keep  # outputs unchanged (none before)
+        outcomes.add(proc.returncode)
+    assert outcomes == {0, 1}  # the sweep reached both ends

@@ -20,10 +20,10 @@ Every function accepts either a path (the file is opened and closed) or an open 
 from __future__ import annotations
 
 import contextlib
-import gc
-import io as io_text
+import errno
 import json
 import sys
+import traceback
 from pathlib import Path
 from typing import Iterable, Iterator, Mapping, Sequence
 
@@ -61,33 +61,68 @@ def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
         handle = h5py.File(str(path), mode, libver="latest")
     except OSError as err:
         raise OSError(f"Cannot open h5 file {path} (mode {mode!r}): {err}") from err
-    try:
-        yield handle
-    except BaseException:
-        _close_quietly(handle)
-        raise
-    try:
-        handle.close()
-    except BaseException:
-        _close_quietly(handle)
-        raise
-
-
-def _close_quietly(handle: h5py.File) -> None:
-    """Close a file whose writes may have failed (e.g. a full disk) without h5py's reports:
-    each of its objects that cannot be released prints a traceback and "Exception ignored in
-    ObjectID.__dealloc__" to stderr; the caller raises one error naming the file instead."""
-    previous = sys.unraisablehook
-    sys.unraisablehook = lambda unraisable: None
-    try:
-        with contextlib.redirect_stderr(io_text.StringIO()):
-            try:
+    if mode == "r":
+        try:
+            yield handle
+        finally:
+            handle.close()
+        return
+    with _failed_writes() as failures:
+        try:
+            yield handle
+        except BaseException as err:
+            if not (failures or _disk_full(str(err))):
                 handle.close()
-            except Exception:  # noqa: BLE001 - the error that matters is being raised
-                pass
-            gc.collect()
+                raise
+            # a file HDF5 failed to write is never closed (closing it, also by garbage
+            # collection, can crash libhdf5): the error keeps it until the process ends
+            err.abandoned_h5 = handle
+            raise
+        if failures:
+            error = OSError(errno.ENOSPC if _disk_full(failures[0]) else errno.EIO,
+                            f"Writing {path} failed: "
+                            + ("No space left on device" if _disk_full(failures[0]) else
+                               failures[0].split("(")[0].strip()))
+            error.abandoned_h5 = handle
+            raise error
+        handle.close()
+
+
+def _disk_full(text: str) -> bool:
+    return "errno = 28" in text or "No space left on device" in text
+
+
+@contextlib.contextmanager
+def _failed_writes() -> Iterator[list[str]]:
+    """Collect (and keep off the console) the errors h5py can only report, not raise: an
+    object of a file whose writes failed (e.g. a full disk) cannot be released and h5py prints
+    a traceback and "Exception ignored in ObjectID.__dealloc__" for each. Once one occurred,
+    HDF5's state for that file is broken (closing it can crash the process), so the caller
+    raises instead of closing."""
+    found: list[str] = []
+    hooks = sys.excepthook, sys.unraisablehook
+
+    def from_h5py(text: str) -> bool:
+        return "h5py" in text or "id ref count" in text
+
+    def excepthook(kind, value, tb):
+        if from_h5py(f"{kind} {value} {traceback.extract_tb(tb)}"):
+            found.append(str(value))
+        else:
+            hooks[0](kind, value, tb)
+
+    def unraisablehook(unraisable):
+        text = f"{unraisable.exc_value} {unraisable.object!r} {unraisable.err_msg}"
+        if from_h5py(text):
+            found.append(str(unraisable.exc_value))
+        else:
+            hooks[1](unraisable)
+
+    sys.excepthook, sys.unraisablehook = excepthook, unraisablehook
+    try:
+        yield found
     finally:
-        sys.unraisablehook = previous
+        sys.excepthook, sys.unraisablehook = hooks
 
 
 def _file_name(hfile) -> str:
