@@ -63,6 +63,12 @@ def _check_fit(retrieval, features_file, matches_file, features, matches, retrie
         raise ValueError(f"{matches} holds none of the {len(pairs)} query pairs of "
                          f"{retrieval_path} (e.g. {pairs[0][0]} {pairs[0][1]}): it is not the "
                          "matches file of these pairs")
+    recorded = h5.recorded_keypoint_sets(matches_file)
+    if recorded:
+        for name in sorted({n for q, d, _, _ in found[:max_checked] for n in (q, d)}):
+            if name in recorded and h5.has_keypoints(features_file, name):
+                h5.check_indexed_keypoints(recorded, name, h5.read_keypoints(features_file, name),
+                                           matches, features)
     counts: dict[str, int | None] = {}
     for q, d, key, reverse in found[:max_checked]:
         first, second = (d, q) if reverse else (q, d)

@@ -137,7 +137,9 @@ class _Outputs:
                 self.current = self.tmp_f
                 h5.write_provenance(self.ff, provenance if job.registry is None else
                                     {**provenance, REGISTRY_KEY: list(job.registry)})
-                h5.write_provenance(self.fm, provenance)
+                indexed = {n for pair in h5.list_pairs(self.fm) or [] for n in pair}
+                h5.write_provenance(self.fm, {**provenance,
+                                              h5.KEYPOINT_SETS: h5.keypoint_sets(self.ff, indexed)})
             io.fsync_file(self.tmp_f)
             io.fsync_file(self.tmp_m)
         except (OSError, RuntimeError) as err:

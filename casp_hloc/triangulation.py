@@ -121,9 +121,11 @@ def import_features_and_matches(database: Path, name_to_id: dict[str, int], feat
     """Keypoints of every database image and the matches of ``pairs`` into ``database``."""
     names = sorted(name_to_id, key=name_to_id.get)
     counts: dict[str, int] = {}
+    recorded = h5.recorded_keypoint_sets(matches)  # what the matches index (files of ours)
 
     def counted():
         for name, kp in iter_keypoints(features, names):
+            h5.check_indexed_keypoints(recorded, name, kp, matches, features)
             counts[name] = len(kp)
             yield name, kp
 

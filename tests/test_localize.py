@@ -344,3 +344,12 @@ def test_inputs_that_do_not_belong_together_are_refused(setup, tmp_path):
                          d / "pairs-loc.txt")
     check_inputs_fit(retrieval, d / "feats.h5", d / "matches.h5", d / "feats.h5",
                      d / "matches.h5", d / "pairs-loc.txt")  # the right files pass
+    # same counts, other points: caught by the keypoint sets a matches file of ours records
+    recorded = tmp_path / "recorded.h5"
+    recorded.write_bytes((d / "matches.h5").read_bytes())
+    h5.write_provenance(recorded, {h5.KEYPOINT_SETS: h5.keypoint_sets(d / "feats.h5", qnames)})
+    moved = _copy_features(d / "feats.h5", tmp_path / "moved.h5")
+    kp = h5.read_keypoints(moved, qnames[0])
+    h5.write_features(moved, qnames[0], kp + 3.0, np.ones(len(kp)), (313, 471))
+    with pytest.raises(ValueError, match=rf"recorded.h5 indexes other keypoints of {qnames[0]}"):
+        run(moved, recorded)

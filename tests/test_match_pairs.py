@@ -87,6 +87,7 @@ def test_outputs_are_hloc_readable(scene):
     prov = h5.read_provenance(matches)
     prov_f = h5.read_provenance(feats)
     assert prov_f.pop("matches_files") == [matches.name]  # who indexes the features file
+    assert sorted(prov.pop("keypoint_sets")) == sorted(h5.list_h5_names(feats))
     assert prov == prov_f and prov["conf"]["model"]["threshold"] == 0.0
     assert prov["weights"].startswith("random")
 
@@ -330,6 +331,7 @@ def test_overwrite_replaces_outputs_of_another_conf(scene, tmp_path):
     assert prov["fingerprint"] != first and prov["max_kps"] == 10
     prov_f = h5.read_provenance(f2)
     assert prov_f.pop("matches_files") == [m2.name]  # the matches files indexing f2
+    assert prov.pop("keypoint_sets")["a.jpg"][0] == len(get_keypoints(f2, "a.jpg"))
     assert prov == prov_f
     assert all(len(get_keypoints(f2, n)) <= 10 for n in ["a.jpg", "b.jpg"])
     assert 0 < len(get_matches(m2, "a.jpg", "b.jpg")[0]) <= 10

@@ -43,6 +43,9 @@ def test_write_merges_the_raw_store_into_both_outputs(tmp_path, monkeypatch):
     prov = h5.read_provenance(job.matches)
     prov_f = h5.read_provenance(job.features)
     assert prov_f.pop("matches_files") == ["m.h5"]  # the features file records who indexes it
+    # the matches file records the keypoint sets its indices point at
+    kps = {n: h5.read_keypoints(job.features, n) for n in ("a", "b")}
+    assert prov.pop("keypoint_sets") == {n: [len(k), h5.keypoint_digest(k)] for n, k in kps.items()}
     assert prov == prov_f
     assert (prov["fingerprint"], prov["matcher_fingerprint"], prov["weights"]) == \
         ("fp", "matcher-fp", "w")

@@ -207,3 +207,26 @@ def test_a_killed_rerun_is_redone_not_skipped(setup, tmp_path, monkeypatch):
     assert (tmp_path / "sfm" / "points3D.bin").stat().st_mtime_ns != stamp
     rec = json.loads((tmp_path / "sfm" / "triangulation.json").read_text())
     assert "status" not in rec and rec["stats"]["num_points3D"] > 0
+
+
+def test_keypoints_other_than_the_matches_index_are_refused(setup, tmp_path):
+    """#24 item 2: a features file rebuilt after the matching (same counts, other points) gave
+    matches whose indices point at other keypoints, silently. A matches file of ours records the
+    keypoint sets it indexes; keypoints appended later (extend_keypoints) still pass."""
+    import shutil
+
+    d, views, tracks, ref, _ = setup
+    matches, feats = tmp_path / "matches.h5", tmp_path / "feats.h5"
+    shutil.copy(d / "matches.h5", matches)
+    shutil.copy(d / "feats.h5", feats)
+    names = [v.name for v in views]
+    h5.write_provenance(matches, {h5.KEYPOINT_SETS: h5.keypoint_sets(feats, names)})
+    kp, sc = h5.read_keypoints(feats, names[1]), h5.read_scores(feats, names[1])
+    grown = np.concatenate([kp, [[5.0, 6.0]]]).astype(np.float32)
+    h5.write_features(feats, names[1], grown, np.append(sc, 1.0), (320, 240))
+    triangulation.main(tmp_path / "ok", ref, None, d / "pairs.txt", feats, matches, conf=FAST)
+    h5.write_features(feats, names[1], kp[::-1].copy(), sc[::-1].copy(), (320, 240))
+    with pytest.raises(ValueError, match=rf"matches.h5 indexes other keypoints of {names[1]} "
+                                         r"than .*feats.h5"):
+        triangulation.main(tmp_path / "bad", ref, None, d / "pairs.txt", feats, matches,
+                           conf=FAST)
