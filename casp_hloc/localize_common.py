@@ -22,7 +22,7 @@ import numpy as np
 
 from . import colmap
 from .conf import merge
-from .utils import h5, io, records
+from .utils import h5, io, keypoint_sets, records
 from .utils.cli import run_cli
 from .utils.poses import write_poses
 
@@ -63,11 +63,11 @@ def _check_fit(retrieval, features_file, matches_file, features, matches, retrie
         raise ValueError(f"{matches} holds none of the {len(pairs)} query pairs of "
                          f"{retrieval_path} (e.g. {pairs[0][0]} {pairs[0][1]}): it is not the "
                          "matches file of these pairs")
-    recorded = h5.recorded_keypoint_sets(matches_file)
+    recorded = keypoint_sets.recorded_keypoint_sets(matches_file)
     if recorded:
         for name in sorted({n for q, d, _, _ in found[:max_checked] for n in (q, d)}):
             if name in recorded and h5.has_keypoints(features_file, name):
-                h5.check_indexed_keypoints(recorded, name, h5.read_keypoints(features_file, name),
+                keypoint_sets.check_indexed_keypoints(recorded, name, h5.read_keypoints(features_file, name),
                                            matches, features)
     counts: dict[str, int | None] = {}
     for q, d, key, reverse in found[:max_checked]:

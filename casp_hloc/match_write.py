@@ -21,7 +21,7 @@ import numpy as np
 from . import __version__
 from . import merge_keypoints as mk
 from .match_job import REGISTRY_KEY, MatchJob
-from .utils import h5, io
+from .utils import h5, io, keypoint_sets
 from .utils.raw_matches import RawReader, RawStore
 
 logger = logging.getLogger("casp_hloc")
@@ -138,8 +138,8 @@ class _Outputs:
                 h5.write_provenance(self.ff, provenance if job.registry is None else
                                     {**provenance, REGISTRY_KEY: list(job.registry)})
                 indexed = {n for pair in h5.list_pairs(self.fm) or [] for n in pair}
-                h5.write_provenance(self.fm, {**provenance,
-                                              h5.KEYPOINT_SETS: h5.keypoint_sets(self.ff, indexed)})
+                sets = keypoint_sets.keypoint_sets(self.ff, indexed)  # what the indices point at
+                h5.write_provenance(self.fm, {**provenance, keypoint_sets.KEYPOINT_SETS: sets})
             io.fsync_file(self.tmp_f)
             io.fsync_file(self.tmp_m)
         except (OSError, RuntimeError) as err:

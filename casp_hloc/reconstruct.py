@@ -106,11 +106,9 @@ confs = {
                 "triangulation": {"ignore_two_view_tracks": False}}},
         ],
         "retry_below": 0.95,
-        # an image COLMAP registers observing fewer 3D points of tracks over >= 3 images than
-        # this is taken out of its model (and does not count for the largest-model choice):
-        # e.g. a photo of another place that the relaxed retries placed and then held with
-        # two-view tracks of wrong matches (measured: such a photo 0, the real sacre_coeur
-        # photos 24-287, the fountain-P11 ones 1758-2277)
+        # an image registered observing fewer 3D points of tracks over >= 3 images is taken
+        # out of its model (and of the largest-model choice), e.g. a photo of another place
+        # held by two-view tracks of wrong matches (0; real sacre_coeur photos: 24-287)
         "min_image_points": 10,
         # 1 thread: the same model for the same inputs and seed, run after run (tested); with
         # more threads COLMAP's parallel parts are free to schedule work differently, and
@@ -357,15 +355,10 @@ def _fail(job: _Job, summary: dict, db_stats: dict, attempts: list[dict]) -> Non
 def _keep_largest(sfm_dir: Path, best_dir: Path) -> colmap.SfMModel:
     """Copy the model files of ``best_dir`` into ``sfm_dir`` (replacing an earlier model)."""
     tmp = sfm_dir / ".best.tmp"  # the new model complete here first, then moved over the old
-    if tmp.exists():  # left by a killed run
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    for f in best_dir.iterdir():
-        (tmp / f.name).write_bytes(f.read_bytes())
+    shutil.rmtree(tmp, ignore_errors=True)  # left by a killed run
+    shutil.copytree(best_dir, tmp)
     move_model(tmp, sfm_dir)
-    for f in tmp.iterdir():
-        f.unlink()
-    tmp.rmdir()
+    shutil.rmtree(tmp)
     return colmap.read_model(sfm_dir)
 
 
@@ -379,10 +372,9 @@ def _finish(job: _Job, summary: dict, models: list[tuple[Path, dict]]) -> None:
         "other_models": [{"path": str(d), **s} for d, s in models[1:]],
         "registered": registered,
         "unregistered": sorted(set(job.names) - set(registered)),
-        "left_out": {name: f"registered by COLMAP observing {n} 3D points of tracks over >= 3 "
-                           f"images (< min_image_points {job.conf['min_image_points']}): taken "
-                           "out of the model"
-                     for name, n in sorted(best_stats.get("weak_images", {}).items())},
+        "left_out": {n: f"registered with {k} points of tracks over >= 3 images (< "
+                        f"min_image_points {job.conf['min_image_points']}): taken out"
+                     for n, k in sorted(best_stats.get("weak_images", {}).items())},
     })
     if summary["left_out"]:
         logger.warning("Left out of the model (registered without its structure): %s",

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import colmap, viz_3d
 from .conf import merge, parse_overrides, to_json
-from .utils import h5, io, records
+from .utils import h5, io, keypoint_sets, records
 from .utils.parsers import parse_pairs, write_pairs
 from .utils.cli import parse_args, run as run_cli_main
 
@@ -121,11 +121,11 @@ def import_features_and_matches(database: Path, name_to_id: dict[str, int], feat
     """Keypoints of every database image and the matches of ``pairs`` into ``database``."""
     names = sorted(name_to_id, key=name_to_id.get)
     counts: dict[str, int] = {}
-    recorded = h5.recorded_keypoint_sets(matches)  # what the matches index (files of ours)
+    recorded = keypoint_sets.recorded_keypoint_sets(matches)  # what the matches index (files of ours)
 
     def counted():
         for name, kp in iter_keypoints(features, names):
-            h5.check_indexed_keypoints(recorded, name, kp, matches, features)
+            keypoint_sets.check_indexed_keypoints(recorded, name, kp, matches, features)
             counts[name] = len(kp)
             yield name, kp
 

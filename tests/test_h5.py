@@ -72,14 +72,6 @@ def test_keypoints_of_another_layout_are_refused(tmp_path, data):
         h5.find_features([path], {"a.jpg"})
 
 
-def test_a_fifo_is_not_opened_as_h5(tmp_path):
-    import os
-
-    os.mkfifo(tmp_path / "f.h5")
-    with pytest.raises(ValueError, match="not a regular file.*f.h5"):
-        h5.read_keypoints(tmp_path / "f.h5", "a.jpg")
-
-
 def test_matches_round_trip_reversed_and_layout(tmp_path):
     path = tmp_path / "m.h5"
     m0 = np.array([2, -1, 0, -1, 1], np.int64)

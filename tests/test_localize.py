@@ -10,7 +10,7 @@ import pytest
 from casp_hloc import colmap, evaluate, localize_sfm, triangulation
 from casp_hloc.localize_common import check_inputs_fit
 from casp_hloc.synthetic import make_scene, orbit_views, write_tracks
-from casp_hloc.utils import h5
+from casp_hloc.utils import h5, keypoint_sets
 from casp_hloc.utils.poses import read_poses, rotmat_to_qvec, write_poses
 
 QUERIES = (2, 5)
@@ -347,7 +347,7 @@ def test_inputs_that_do_not_belong_together_are_refused(setup, tmp_path):
     # same counts, other points: caught by the keypoint sets a matches file of ours records
     recorded = tmp_path / "recorded.h5"
     recorded.write_bytes((d / "matches.h5").read_bytes())
-    h5.write_provenance(recorded, {h5.KEYPOINT_SETS: h5.keypoint_sets(d / "feats.h5", qnames)})
+    h5.write_provenance(recorded, {keypoint_sets.KEYPOINT_SETS: keypoint_sets.keypoint_sets(d / "feats.h5", qnames)})
     moved = _copy_features(d / "feats.h5", tmp_path / "moved.h5")
     kp = h5.read_keypoints(moved, qnames[0])
     h5.write_features(moved, qnames[0], kp + 3.0, np.ones(len(kp)), (313, 471))

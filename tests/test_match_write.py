@@ -9,7 +9,7 @@ import pytest
 from casp_hloc import match_pairs
 from casp_hloc.match_job import MatchJob
 from casp_hloc.match_write import _space_needed, write
-from casp_hloc.utils import h5, io
+from casp_hloc.utils import h5, io, keypoint_sets
 from casp_hloc.utils.distributed import Dist
 from casp_hloc.utils.raw_matches import RawStore
 
@@ -45,7 +45,7 @@ def test_write_merges_the_raw_store_into_both_outputs(tmp_path, monkeypatch):
     assert prov_f.pop("matches_files") == ["m.h5"]  # the features file records who indexes it
     # the matches file records the keypoint sets its indices point at
     kps = {n: h5.read_keypoints(job.features, n) for n in ("a", "b")}
-    assert prov.pop("keypoint_sets") == {n: [len(k), h5.keypoint_digest(k)] for n, k in kps.items()}
+    assert prov.pop("keypoint_sets") == {n: [len(k), keypoint_sets.keypoint_digest(k)] for n, k in kps.items()}
     assert prov == prov_f
     assert (prov["fingerprint"], prov["matcher_fingerprint"], prov["weights"]) == \
         ("fp", "matcher-fp", "w")

@@ -8,7 +8,7 @@ import pytest
 
 from casp_hloc import colmap, triangulation
 from casp_hloc.synthetic import make_scene, orbit_views, write_tracks
-from casp_hloc.utils import h5
+from casp_hloc.utils import h5, keypoint_sets
 
 FAST = {"num_threads": 1}
 
@@ -220,7 +220,7 @@ def test_keypoints_other_than_the_matches_index_are_refused(setup, tmp_path):
     shutil.copy(d / "matches.h5", matches)
     shutil.copy(d / "feats.h5", feats)
     names = [v.name for v in views]
-    h5.write_provenance(matches, {h5.KEYPOINT_SETS: h5.keypoint_sets(feats, names)})
+    h5.write_provenance(matches, {keypoint_sets.KEYPOINT_SETS: keypoint_sets.keypoint_sets(feats, names)})
     kp, sc = h5.read_keypoints(feats, names[1]), h5.read_scores(feats, names[1])
     grown = np.concatenate([kp, [[5.0, 6.0]]]).astype(np.float32)
     h5.write_features(feats, names[1], grown, np.append(sc, 1.0), (320, 240))

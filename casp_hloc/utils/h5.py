@@ -19,19 +19,14 @@ Every function accepts either a path (the file is opened and closed) or an open 
 """
 from __future__ import annotations
 
-import contextlib
-import errno
-import hashlib
 import json
-import sys
-import traceback
-from pathlib import Path
-from typing import Iterable, Iterator, Mapping, Sequence
+from typing import Iterable, Mapping, Sequence
 
 import h5py
 import numpy as np
 
-from . import io
+from .h5_files import file_name as _file_name
+from .h5_files import open_h5  # noqa: F401 (every reader and writer of the layout opens through it)
 
 KEYPOINTS = "keypoints"
 IMAGE_DIGEST = "image_sha1"  # group attribute: SHA-1 of the image file the keypoints came from
@@ -46,88 +41,6 @@ _NAMES_ATTR = "names"  # pair group attribute: JSON [name0, name1] (the unflatte
 
 class PairKeyCollision(ValueError):
     """Two different pairs of image names map to the same matches key (hloc's ``/`` -> ``-``)."""
-
-
-@contextlib.contextmanager
-def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
-    """Open ``path_or_file`` (``libver="latest"``) or pass an already open file through."""
-    if isinstance(path_or_file, (h5py.File, h5py.Group)):
-        yield path_or_file
-        return
-    path = Path(path_or_file)
-    if mode == "r" and not path.exists():
-        raise FileNotFoundError(f"h5 file does not exist: {path}")
-    io.check_regular(path, "h5 file")
-    try:
-        handle = h5py.File(str(path), mode, libver="latest")
-    except OSError as err:
-        raise OSError(f"Cannot open h5 file {path} (mode {mode!r}): {err}") from err
-    if mode == "r":
-        try:
-            yield handle
-        finally:
-            handle.close()
-        return
-    with _failed_writes() as failures:
-        try:
-            yield handle
-        except BaseException as err:
-            if not (failures or _disk_full(str(err))):
-                handle.close()
-                raise
-            # a file HDF5 failed to write is never closed (closing it, also by garbage
-            # collection, can crash libhdf5): the error keeps it until the process ends
-            err.abandoned_h5 = handle
-            raise
-        if failures:
-            error = OSError(errno.ENOSPC if _disk_full(failures[0]) else errno.EIO,
-                            f"Writing {path} failed: "
-                            + ("No space left on device" if _disk_full(failures[0]) else
-                               failures[0].split("(")[0].strip()))
-            error.abandoned_h5 = handle
-            raise error
-        handle.close()
-
-
-def _disk_full(text: str) -> bool:
-    return "errno = 28" in text or "No space left on device" in text
-
-
-@contextlib.contextmanager
-def _failed_writes() -> Iterator[list[str]]:
-    """Collect (and keep off the console) the errors h5py can only report, not raise: an
-    object of a file whose writes failed (e.g. a full disk) cannot be released and h5py prints
-    a traceback and "Exception ignored in ObjectID.__dealloc__" for each. Once one occurred,
-    HDF5's state for that file is broken (closing it can crash the process), so the caller
-    raises instead of closing."""
-    found: list[str] = []
-    hooks = sys.excepthook, sys.unraisablehook
-
-    def from_h5py(text: str) -> bool:
-        return "h5py" in text or "id ref count" in text
-
-    def excepthook(kind, value, tb):
-        if from_h5py(f"{kind} {value} {traceback.extract_tb(tb)}"):
-            found.append(str(value))
-        else:
-            hooks[0](kind, value, tb)
-
-    def unraisablehook(unraisable):
-        text = f"{unraisable.exc_value} {unraisable.object!r} {unraisable.err_msg}"
-        if from_h5py(text):
-            found.append(str(unraisable.exc_value))
-        else:
-            hooks[1](unraisable)
-
-    sys.excepthook, sys.unraisablehook = excepthook, unraisablehook
-    try:
-        yield found
-    finally:
-        sys.excepthook, sys.unraisablehook = hooks
-
-
-def _file_name(hfile) -> str:
-    return getattr(hfile, "filename", str(hfile))
 
 
 # ------------------------------------------------------------------------------------ pair keys
@@ -509,50 +422,6 @@ def read_provenance(path) -> dict | None:
     if isinstance(raw, bytes):
         raw = raw.decode()
     return json.loads(raw)
-
-
-# ------------------------------------------------------------------------- keypoint identity
-KEYPOINT_SETS = "keypoint_sets"  # matches provenance: {image: [count, digest]} it indexes
-
-
-def keypoint_digest(keypoints: np.ndarray) -> str:
-    """A short digest of a keypoint set (its float32 x, y rows in order)."""
-    data = np.ascontiguousarray(keypoints, np.float32).tobytes()
-    return hashlib.sha1(data).hexdigest()[:16]
-
-
-def keypoint_sets(features_file, names) -> dict[str, list]:
-    """``{image: [count, digest]}`` of the keypoint sets of ``names`` in ``features_file``: what
-    a matches file records of the keypoints its indices point at."""
-    with open_h5(features_file) as hfile:
-        out = {}
-        for name in sorted(set(names)):
-            if has_keypoints(hfile, name):
-                kp = read_keypoints(hfile, name)
-                out[name] = [len(kp), keypoint_digest(kp)]
-    return out
-
-
-def check_indexed_keypoints(recorded: Mapping | None, name: str, keypoints: np.ndarray,
-                            matches, features) -> None:
-    """Refuse keypoints of ``name`` other than those the matches file recorded when it was
-    written (``recorded``: its :data:`KEYPOINT_SETS`; None, e.g. a file written by hloc, or an
-    image it does not record: nothing to check). Keypoints appended later (``extend_keypoints``)
-    keep the recorded ones as a prefix and pass."""
-    if not recorded or name not in recorded:
-        return
-    count, digest = recorded[name]
-    if len(keypoints) < count or keypoint_digest(keypoints[:count]) != digest:
-        raise ValueError(
-            f"{matches} indexes other keypoints of {name} than {features} holds ({count} "
-            f"recorded when the matches were written, {len(keypoints)} now, not the same "
-            "points): the features file was rebuilt or replaced after the matches were made. "
-            "Use the features file that matching wrote with these matches, or match again.")
-
-
-def recorded_keypoint_sets(matches) -> dict | None:
-    """The keypoint sets a matches file of ours records (None for other files)."""
-    return (read_provenance(matches) or {}).get(KEYPOINT_SETS)
 
 
 # ------------------------------------------------------------------------- global descriptors
