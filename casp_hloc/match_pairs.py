@@ -203,14 +203,18 @@ def check_conf(conf: dict, max_kps) -> None:
     cell = conf["merge"]["cell_size"]
     if not isinstance(cell, int) or cell < 1:
         bad("merge.cell_size", cell, "an integer >= 1 (lattice nodes per cell side)")
-    if not conf["merge"]["max_error"] > 0:
+    if not (_is_number(conf["merge"]["max_error"]) and conf["merge"]["max_error"] > 0):
         bad("merge.max_error", conf["merge"]["max_error"], "> 0 (network pixels)")
     threshold = conf["model"].get("threshold")
-    if threshold is not None and not 0 <= threshold < 1:
+    if threshold is not None and not (_is_number(threshold) and 0 <= threshold < 1):
         bad("model.threshold", threshold, "in [0, 1) (a coarse confidence), or None")
     size = conf["model"].get("resize_max")
     if size is not None and (not isinstance(size, int) or size < 32):
         bad("model.resize_max", size, "an integer >= 32 (long side in pixels), or None")
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _plan(conf: dict, todo: list, sizes: dict, image_dir: Path, features: Path, matches: Path,
@@ -297,6 +301,12 @@ def _output_paths(conf: dict, pairs: Path, export_dir: Path | None, features: Pa
             raise ValueError("Give export_dir or an explicit matches path")
         matches = Path(export_dir) / f"{conf['output']}_{pairs.stem}.h5"
     features, matches = Path(features), Path(matches)
+    for path in (features, matches):
+        if path.is_dir():
+            raise IsADirectoryError(f"The output {path} is a folder: give a file path")
+        for parent in path.parents:
+            if parent.exists() and not parent.is_dir():
+                raise NotADirectoryError(f"The output folder {parent} is a file, not a folder")
     if features.absolute() == matches.absolute():
         raise ValueError(f"The features and matches outputs must be different files: {features}")
     return features, matches

@@ -84,6 +84,8 @@ def main(image_dir: Path, features: Path, matches: Path, pairs: Path | None = No
     ``features`` and match every pair into ``matches``; returns ``matches``."""
     conf = merge(confs["sift"], conf or {})
     images, features, matches = Path(image_dir), Path(features), Path(matches)
+    if features.absolute() == matches.absolute():
+        raise ValueError(f"The features and matches outputs must be different files: {features}")
     if pairs is not None:
         pair_list = parse_pairs(pairs)
     else:

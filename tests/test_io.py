@@ -94,3 +94,9 @@ def test_non_regular_inputs_are_refused(tmp_path):
         io.require_paths([(fifo, "pairs file")])
     io.require_paths([(tmp_path, "folder")])  # folders pass
     io.check_regular(tmp_path / "missing")  # missing: the caller's case
+
+
+def test_a_write_onto_a_folder_is_refused_in_our_words(tmp_path):
+    with pytest.raises(IsADirectoryError, match=r"Cannot write .*: it is a folder"):
+        io.write_text(tmp_path, "x")
+    assert list(tmp_path.iterdir()) == []  # no temporary file left

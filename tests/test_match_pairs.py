@@ -376,6 +376,8 @@ def test_a_script_without_main_guard_runs_once_and_quietly(scene, tmp_path):
                                            ({"batch_size": -2}, "batch_size"),
                                            ({"merge": {"cell_size": 0}}, "merge.cell_size"),
                                            ({"model": {"threshold": 2.0}}, "model.threshold"),
+                                           ({"model": {"threshold": "abc"}}, "model.threshold"),
+                                           ({"merge": {"max_error": "abc"}}, "merge.max_error"),
                                            ({"max_kps": -5}, "max_kps"),
                                            ({"num_workers": -1}, "num_workers")])
 def test_conf_values_that_mean_nothing_are_refused(scene, tmp_path, override, key):
@@ -384,3 +386,18 @@ def test_conf_values_that_mean_nothing_are_refused(scene, tmp_path, override, ke
         match_pairs.main(merge(small_conf(), override), root / "pairs.txt", root / "images",
                          tmp_path, weights="random")
     assert not list(tmp_path.iterdir())  # refused before anything was written
+
+
+def test_outputs_where_a_file_or_folder_stands_are_refused(scene, tmp_path):
+    """An export folder that is a file, or an output path that is a folder: our words, not
+    "[Errno 17] File exists"."""
+    root = scene[0]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(NotADirectoryError, match=r"output folder .*file is a file"):
+        match_pairs.main(small_conf(), root / "pairs.txt", root / "images", tmp_path / "file",
+                         weights="random")
+    (tmp_path / "dir.h5").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"output .*dir.h5 is a folder"):
+        match_pairs.main(small_conf(), root / "pairs.txt", root / "images",
+                         features=tmp_path / "dir.h5", matches=tmp_path / "m.h5",
+                         weights="random")

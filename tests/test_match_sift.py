@@ -64,6 +64,8 @@ def test_main_writes_hloc_files_and_resumes(tmp_path):
     assert h5.has_pair(matches, "a.png", "c.png") and h5.has_pair(matches, "b.png", "c.png")
     with pytest.raises(ValueError, match="overwrite"):
         match_sift.main(images, feats, matches, conf={"ratio": 0.9})
+    with pytest.raises(ValueError, match="must be different files"):  # was written into one
+        match_sift.main(images, tmp_path / "one.h5", tmp_path / "one.h5")
 
 
 @pytest.mark.parametrize("module,flag", [("casp_hloc.match_sift", "--features"),

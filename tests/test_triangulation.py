@@ -230,3 +230,11 @@ def test_keypoints_other_than_the_matches_index_are_refused(setup, tmp_path):
                                          r"than .*feats.h5"):
         triangulation.main(tmp_path / "bad", ref, None, d / "pairs.txt", feats, matches,
                            conf=FAST)
+
+
+def test_a_reference_that_is_not_a_model_is_named(setup, tmp_path):
+    d, views, tracks, ref, _ = setup
+    (tmp_path / "notamodel").mkdir()
+    with pytest.raises(ValueError, match=r"Cannot read a COLMAP model from .*notamodel"):
+        triangulation.main(tmp_path / "sfm", tmp_path / "notamodel", None, d / "pairs.txt",
+                           d / "feats.h5", d / "matches.h5", conf=FAST)

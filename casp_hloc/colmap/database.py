@@ -9,6 +9,7 @@ import numpy as np
 import pycolmap
 
 from .cameras import check_camera_params, to_colmap
+from .model import open_reconstruction
 from .version import colmap_logging
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
@@ -37,7 +38,7 @@ def create_database_from_model(model_dir: str | Path, database_path: str | Path)
     """(Re)create ``database_path`` mirroring the model's camera, rig, frame and image ids
     (what ``triangulate_points`` needs). Returns {image name: image_id}."""
     database_path = Path(database_path)
-    rec = pycolmap.Reconstruction(str(model_dir))
+    rec = open_reconstruction(model_dir)
     _reset(database_path)
     with pycolmap.Database.open(str(database_path)) as db:
         for cam in rec.cameras.values():

@@ -121,13 +121,18 @@ def read_model(path, with_points2D: bool = True, with_xys: bool = False) -> SfMM
     if is_reconstruction(path) and not isinstance(path, os.PathLike):
         return model_from_reconstruction(path, None, with_points2D, with_xys)
     path = Path(path)
+    return model_from_reconstruction(open_reconstruction(path), path, with_points2D, with_xys)
+
+
+def open_reconstruction(path: str | Path) -> "pycolmap.Reconstruction":
+    """``pycolmap.Reconstruction`` of a model directory, with an error naming the folder."""
+    path = Path(path)
     if not path.is_dir():
         raise FileNotFoundError(f"COLMAP model directory does not exist: {path}")
     try:
-        rec = pycolmap.Reconstruction(str(path))
+        return pycolmap.Reconstruction(str(path))
     except ValueError as e:
         raise ValueError(f"Cannot read a COLMAP model from {path}: {e}") from None
-    return model_from_reconstruction(rec, path, with_points2D, with_xys)
 
 
 def model_from_reconstruction(rec: "pycolmap.Reconstruction", path: str | Path | None,

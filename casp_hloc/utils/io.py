@@ -63,6 +63,8 @@ def _temp_name(final: Path, tag: str = "") -> Path:
 def write_bytes(path: str | Path, data: bytes) -> Path:
     """Atomically and durably replace ``path`` with ``data``."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"Cannot write {path}: it is a folder (give a file path)")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
     try:
