@@ -210,7 +210,7 @@ class _Outputs:
         free = io.free_bytes(self.job.matches.parent)
         # HDF5 reports a full disk in its own words (e.g. "Disable slist on flush dest failure
         # failed"), the system's errno only deep inside the text, if at all
-        if code is None and ("errno = 28" in str(cause) or free < need):
+        if code is None and (io.is_disk_full(str(cause)) or free < need):
             code = errno.ENOSPC
         detail = os.strerror(code) if code else str(cause).split("\n")[0].split(" (")[0]
         matches = self.job.matches

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from .utils import h5
 from .utils.image import list_images
-from .utils.parsers import check_pair_names, parse_image_list, write_pairs
+from .utils.parsers import parse_image_list, write_pairs
 from .utils.cli import print_main, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
@@ -54,7 +54,6 @@ def main(output: Path, image_list: Path | list[str] | None = None, image_dir: Pa
     names_ref = _collect(ref_list, ref_dir, ref_features, "ref")
     if len(set(names_q)) != len(names_q):
         raise ValueError("The image list contains duplicate names")
-    check_pair_names(names_q + (names_ref or []))
     if names_ref is None:
         pairs = [(names_q[i], names_q[j]) for i in range(len(names_q))
                  for j in range(i + 1, len(names_q))]

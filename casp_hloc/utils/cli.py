@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import argparse
-import errno
 import logging
 import os
 import re
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from ..conf import parse_overrides
+from . import io
 
 VERBOSE = "--verbose"
 logger = logging.getLogger("casp_hloc")
@@ -140,7 +140,7 @@ def run(cli: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) 
         if verbose:
             traceback.print_exc()
         print(f"error: {_message(err)}", file=sys.stderr)
-        if _disk_full(err):
+        if io.is_disk_full(err):
             # HDF5 keeps a file whose write failed for lack of space half-closed and crashes
             # on it when the interpreter shuts down (h5py issue 914, a bug in libhdf5): the
             # error is printed, every file of ours is closed or removed, so leave at once
@@ -149,11 +149,3 @@ def run(cli: Callable[[Sequence[str]], Any], argv: Sequence[str] | None = None) 
             os._exit(1)
         sys.exit(1)
 
-
-def _disk_full(err: BaseException) -> bool:
-    """Whether ``err`` (or an error it was raised from) is a full disk (ENOSPC)."""
-    while err is not None:
-        if getattr(err, "errno", None) == errno.ENOSPC or "No space left on device" in str(err):
-            return True
-        err = err.__cause__ or err.__context__
-    return False

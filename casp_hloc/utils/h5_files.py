@@ -40,7 +40,7 @@ def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
         try:
             yield handle
         except BaseException as err:
-            if not (failures or _disk_full(str(err))):
+            if not (failures or io.is_disk_full(err)):
                 handle.close()
                 raise
             # a file HDF5 failed to write is never closed (closing it, also by garbage
@@ -48,17 +48,13 @@ def open_h5(path_or_file, mode: str = "r") -> Iterator[h5py.File]:
             err.abandoned_h5 = handle
             raise
         if failures:
-            error = OSError(errno.ENOSPC if _disk_full(failures[0]) else errno.EIO,
-                            f"Writing {path} failed: "
-                            + ("No space left on device" if _disk_full(failures[0]) else
+            full = io.is_disk_full(failures[0])
+            error = OSError(errno.ENOSPC if full else errno.EIO, f"Writing {path} failed: "
+                            + ("No space left on device" if full else
                                failures[0].split("(")[0].strip()))
             error.abandoned_h5 = handle
             raise error
         handle.close()
-
-
-def _disk_full(text: str) -> bool:
-    return "errno = 28" in text or "No space left on device" in text
 
 
 @contextlib.contextmanager

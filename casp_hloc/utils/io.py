@@ -13,6 +13,7 @@ between them completes them with :func:`finish_commit` when it starts again.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -186,8 +187,19 @@ def require_paths(named: Iterable[tuple[str | Path, str]]) -> None:
     for p, what in named:
         if not Path(p).exists():
             raise FileNotFoundError(f"The {what} does not exist: {p}")
-        if not Path(p).is_dir():
-            check_regular(p, what)
+        check_regular(p, what)
+
+
+def is_disk_full(err: BaseException | str) -> bool:
+    """Whether ``err`` (an error, any error it was raised from, or a message) is a full disk:
+    ENOSPC, or HDF5's text of one ("errno = 28" inside its own message)."""
+    while err is not None:
+        if isinstance(err, str):
+            return "errno = 28" in err or "No space left on device" in err
+        if getattr(err, "errno", None) == errno.ENOSPC or is_disk_full(str(err)):
+            return True
+        err = err.__cause__ or err.__context__
+    return False
 
 
 def check_regular(path: str | Path, what: str = "input") -> None:
