@@ -162,9 +162,8 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             dist.barrier()
             todo = pairs_to_match(pair_list, features, matches, overwrite)
             names = sorted({n for p in todo for n in p})
-            sizes = match_raw.image_sizes(names, image_dir, dist, int(conf["num_workers"])) \
-                if todo else {}
-            digests = match_raw.image_digests(names, image_dir) if todo else {}
+            sizes, digests = match_raw.check_images(names, image_dir, dist,
+                                                    int(conf["num_workers"])) if todo else ({}, {})
             cpu.configure_main_threads(conf["num_threads"])
             matcher = _build_matcher(weights, dist.device(), conf["model"])
             conf_fp = fingerprint({"matcher": matcher.fingerprint, "merge": conf["merge"],

@@ -32,7 +32,8 @@ _PRELOAD = (__name__,)  # the workers unpickle the datasets of this module
 
 
 class _SizeDataset(torch.utils.data.Dataset):
-    """Decodes each image once: (name, (width, height)) or (name, error message)."""
+    """Decodes each image once: (name, (width, height, SHA-1 of the file)) or (name, error
+    message); the digest is computed here, in the workers that read the file anyway."""
 
     def __init__(self, names: Sequence[str], image_dir: Path):
         self.names, self.image_dir = list(names), image_dir
@@ -44,9 +45,10 @@ class _SizeDataset(torch.utils.data.Dataset):
         name = self.names[i]
         try:
             image = read_image(self.image_dir / name, grayscale=True)
+            digest = hashlib.sha1((self.image_dir / name).read_bytes()).hexdigest()
         except (OSError, ValueError) as err:
             return name, str(err)
-        return name, (int(image.shape[1]), int(image.shape[0]))
+        return name, (int(image.shape[1]), int(image.shape[0]), digest)
 
 
 class _BatchDataset(torch.utils.data.Dataset):
@@ -72,10 +74,12 @@ class _BatchDataset(torch.utils.data.Dataset):
         return items
 
 
-def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: int
-                ) -> dict[str, tuple[int, int]]:
-    """(width, height) of every image of ``names`` (each rank decodes its share); raises listing
-    the missing images, then the unreadable ones."""
+def check_images(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: int
+                 ) -> tuple[dict[str, tuple[int, int]], dict[str, str]]:
+    """(width, height) and the file's SHA-1 (hex) of every image of ``names`` (each rank decodes
+    its share; the digest is recorded with the keypoints, so that an image replaced under its
+    name is noticed when outputs are extended); raises listing the missing images, then the
+    unreadable ones."""
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
         shown_names = "\n  ".join(shown(n) for n in missing[:50]) + ("\n  ..." if len(missing) > 50 else "")
@@ -94,20 +98,7 @@ def image_sizes(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: 
     if bad:
         raise ValueError(f"{len(bad)} image(s) cannot be read:\n  " +
                          "\n  ".join(f"{v}" for v in list(bad.values())[:50]))
-    return {n: tuple(merged[n]) for n in names}
-
-
-def image_digests(names: Sequence[str], image_dir: Path) -> dict[str, str]:
-    """SHA-1 (hex) of each image file: recorded with its keypoints, so that an image replaced
-    under its name is noticed when outputs are extended."""
-    out = {}
-    for name in names:
-        digest = hashlib.sha1()
-        with open(image_dir / name, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                digest.update(block)
-        out[name] = digest.hexdigest()
-    return out
+    return ({n: tuple(merged[n][:2]) for n in names}, {n: merged[n][2] for n in names})
 
 
 def make_batches(pairs: Sequence[Pair], sizes, batch_size: int) -> list[list[int]]:

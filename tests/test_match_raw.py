@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from casp_hloc.match_raw import image_sizes, make_batches
+from casp_hloc.match_raw import check_images, make_batches
 from casp_hloc.utils.distributed import Dist
 
 
@@ -16,6 +16,10 @@ def test_batches_group_equal_network_sizes_in_file_order():
     # groups sorted by (size0, size1); file order inside a group; batches cut per group
     assert make_batches(pairs, net, 2) == [[0, 2], [4], [1], [3]]
     assert make_batches(pairs, net, 1) == [[0], [2], [4], [1], [3]]
+
+
+def image_sizes(names, image_dir, dist, num_workers):
+    return check_images(names, image_dir, dist, num_workers)[0]
 
 
 def test_image_sizes_list_missing_then_unreadable_images(tmp_path, monkeypatch):
@@ -32,14 +36,14 @@ def test_image_sizes_list_missing_then_unreadable_images(tmp_path, monkeypatch):
         image_sizes(["a.png", "bad.png"], tmp_path, Dist(), 0)
 
 
-def test_image_digests_are_the_files_sha1(tmp_path):
+def test_image_digests_are_the_files_sha1(tmp_path, monkeypatch):
     import hashlib
 
-    from casp_hloc.match_raw import image_digests
-
+    monkeypatch.delenv("WORLD_SIZE", raising=False)
     (tmp_path / "sub").mkdir()
-    (tmp_path / "a.png").write_bytes(b"one")
-    (tmp_path / "sub" / "b.png").write_bytes(b"two" * 500000)
-    assert image_digests(["a.png", "sub/b.png"], tmp_path) == {
-        "a.png": hashlib.sha1(b"one").hexdigest(),
-        "sub/b.png": hashlib.sha1(b"two" * 500000).hexdigest()}
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((40, 60), np.uint8))
+    cv2.imwrite(str(tmp_path / "sub" / "b.png"), np.full((30, 20), 7, np.uint8))
+    sizes, digests = check_images(["a.png", "sub/b.png"], tmp_path, Dist(), 0)
+    assert sizes == {"a.png": (60, 40), "sub/b.png": (20, 30)}
+    assert digests == {n: hashlib.sha1((tmp_path / n).read_bytes()).hexdigest()
+                       for n in ("a.png", "sub/b.png")}
