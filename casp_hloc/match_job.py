@@ -24,7 +24,8 @@ from .utils.distributed import Dist
 logger = logging.getLogger("casp_hloc")
 
 # not in the fingerprint: how a run is executed, or how it adds to existing outputs
-RUNTIME_KEYS = ("batch_size", "num_workers", "num_threads", "keep_raw", "extend_keypoints")
+RUNTIME_KEYS = ("batch_size", "num_workers", "num_threads", "keep_raw", "extend_keypoints",
+                "encoder_cache_mb")
 REGISTRY_KEY = "matches_files"  # features provenance: the matches files that index the file
 
 Pair = tuple[str, str]

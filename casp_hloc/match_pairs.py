@@ -69,6 +69,11 @@ default_conf: dict[str, Any] = {
     # batch_size (and thread count) are bit-identical, resumed ones included.
     "batch_size": 4,              # pairs per forward (pairs are grouped by network sizes)
     "num_workers": 2,             # DataLoader workers decoding/resizing images (1 thread each)
+    # encoder cache: each image is encoded once and its features (about 29 MB per image at
+    # 640 x 480, 73 MB at 1024 x 768 for the lite model) kept while its pairs run, in an order
+    # planned for reuse; MB of features kept at most (on the matching device); 0 = off (every
+    # pair runs the whole forward). Results equal the uncached ones up to float rounding.
+    "encoder_cache_mb": 2048,
     "num_threads": None,          # torch threads of the matching process (None = torch's
                                   # default, i.e. OMP_NUM_THREADS or the core count)
     "keep_raw": False,            # keep <matches>.raw/ after a successful merge (re-merge cheaply)
@@ -197,6 +202,8 @@ def check_conf(conf: dict, max_kps) -> None:
             bad(key, conf[key], "an integer >= 1")
     if not isinstance(conf["num_workers"], int) or conf["num_workers"] < 0:
         bad("num_workers", conf["num_workers"], "an integer >= 0")
+    if not (_is_number(conf["encoder_cache_mb"]) and conf["encoder_cache_mb"] >= 0):
+        bad("encoder_cache_mb", conf["encoder_cache_mb"], "a number >= 0 (MB; 0 = no cache)")
     if max_kps is not None and (not isinstance(max_kps, int) or max_kps < 0):
         bad("max_kps", max_kps, "None, 0 (no cap) or a positive integer")
     cell = conf["merge"]["cell_size"]

@@ -5,6 +5,11 @@ their network sizes checked against CasP's limits; pairs are matched in determin
 pairs whose network sizes agree, decoded and resized by DataLoader workers while the model runs.
 Each batch is appended to the raw store and fsync'ed, so a rerun skips the finished batches.
 Under torchrun every rank matches its share of the batches into its own log of the store.
+
+With the encoder cache on (``encoder_cache_mb`` > 0, the default) each image is decoded and
+encoded once and its features kept while its pairs run, in the order and under the budget that
+:mod:`casp_hloc.match_plan` plans (each rank takes a contiguous run of that order); with 0 every
+batch runs the whole pair forward on its images (the path before the cache).
 """
 from __future__ import annotations
 
@@ -17,9 +22,11 @@ from typing import Sequence
 import torch
 from tqdm import tqdm
 
+from . import match_plan
 from .match_job import MatchJob, Pair
 from .matchers import CasPMatcher
 from .matchers.casp import Preprocessor
+from .matchers.feature_cache import FeatureCache
 from .utils.distributed import Dist
 from .utils.image import read_image
 from .utils.parsers import shown
@@ -74,6 +81,21 @@ class _BatchDataset(torch.utils.data.Dataset):
         return items
 
 
+class _StepDataset(torch.utils.data.Dataset):
+    """One item = the images a plan step encodes, decoded and resized (workers):
+    (step index, [(name, network input, scale), ...])."""
+
+    def __init__(self, steps: Sequence[match_plan.Step], image_dir: Path, prepare: Preprocessor):
+        self.steps, self.image_dir, self.prepare = steps, image_dir, prepare
+
+    def __len__(self):
+        return len(self.steps)
+
+    def __getitem__(self, t):
+        return t, [(name, *self.prepare(read_image(self.image_dir / name, grayscale=True), name))
+                   for name in self.steps[t].encode]
+
+
 def check_images(names: Sequence[str], image_dir: Path, dist: Dist, num_workers: int
                  ) -> tuple[dict[str, tuple[int, int]], dict[str, str]]:
     """(width, height) and the file's SHA-1 (hex) of every image of ``names`` (each rank decodes
@@ -125,21 +147,87 @@ def open_store(job: MatchJob, matcher: CasPMatcher) -> RawStore:
     return store
 
 
+def cache_budget(conf) -> int:
+    """The encoder cache's budget in bytes (``encoder_cache_mb``; 0 = off)."""
+    return int(float(conf.get("encoder_cache_mb", 0)) * 2 ** 20)
+
+
+def reuse_batches(pairs: Sequence[Pair], net: dict, batch_size: int, matcher: CasPMatcher,
+                  budget: int) -> list[list[int]]:
+    """Batches of ``pairs`` in the encoder cache's reuse order (:mod:`casp_hloc.match_plan`)."""
+    largest = max(matcher.feature_bytes(net[n]) for p in pairs for n in p)
+    order = match_plan.reuse_order(pairs, budget // largest)
+    return match_plan.batches_in_order(
+        order, lambda p: (net[pairs[p][0]], net[pairs[p][1]]), batch_size)
+
+
 def match(job: MatchJob, matcher: CasPMatcher) -> RawStore:
     """Match this rank's batches of ``job.fed`` that the raw store lacks; returns the store."""
     net = matcher.preprocessor.check_sizes(job.sizes)
-    batches = make_batches(job.fed, net, int(job.conf["batch_size"]))
-    store = open_store(job, matcher)
+    budget = cache_budget(job.conf)
     dist = job.dist
+    if budget > 0:
+        batches = reuse_batches(job.fed, net, int(job.conf["batch_size"]), matcher, budget)
+        shard = match_plan.shard(batches, dist.world, dist.rank)
+    else:
+        batches = make_batches(job.fed, net, int(job.conf["batch_size"]))
+        shard = [b for k, b in enumerate(batches) if k % dist.world == dist.rank]
+    store = open_store(job, matcher)
     index = store.index()
-    mine = [b for k, b in enumerate(batches) if k % dist.world == dist.rank
-            and not all(job.fed[p] in index for p in b)]
+    mine = [b for b in shard if not all(job.fed[p] in index for p in b)]
     n_pairs = sum(len(b) for b in mine)
     logger.info("Rank %d/%d: matching %d pairs in %d batches (%d pairs done before)", dist.rank,
                 dist.world, n_pairs, len(mine), sum(pair in index for pair in job.fed))
-    if mine:
+    if mine and budget > 0:
+        match_batches_cached(job, matcher, store, mine, net, budget)
+    elif mine:
         match_batches(job, matcher, store, mine)
     return store
+
+
+def match_batches_cached(job: MatchJob, matcher: CasPMatcher, store: RawStore,
+                         batches: list[list[int]], net: dict, budget: int) -> None:
+    """``batches`` with each image encoded once while its pairs run (the plan's drops keep the
+    cached features within ``budget`` bytes), one durable commit per batch."""
+    names = {n for b in batches for p in b for n in job.fed[p]}
+    steps = match_plan.plan_steps(batches, job.fed,
+                                  {n: matcher.feature_bytes(net[n]) for n in names}, budget)
+    dist, cache, scales = job.dist, FeatureCache(), {}
+    start, count = time.time(), 0
+    store.open_writer(dist.rank)
+    bar = tqdm(total=sum(len(b) for b in batches), desc="match pairs", unit="pair",
+               disable=dist.rank != 0, mininterval=2)
+    try:
+        for t, decoded in iterate(_StepDataset(steps, job.image_dir, matcher.preprocessor),
+                                  int(job.conf["num_workers"]), _PRELOAD):
+            step = steps[t]
+            for name in step.drop:
+                cache.drop(matcher, name, net[name])
+            for name, image, scale in decoded:
+                cache.put(matcher, name, net[name], matcher.encode_prepared(image))
+                scales[name] = scale
+            pairs = [job.fed[p] for p in step.pairs]
+            feats = {n: cache.get(matcher, n, net[n]) for pair in pairs for n in pair}
+            if any(f is None for f in feats.values()):
+                raise RuntimeError(f"Internal error: the encoder cache plan lost an image of step {t}")
+            results = matcher.match_encoded([(feats[a], scales[a], feats[b], scales[b])
+                                             for a, b in pairs])
+            for (a, b), res in zip(pairs, results):
+                store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"],
+                             scales[a], scales[b])
+            store.commit()  # the batch is durable: a kill now loses nothing of it
+            for name in step.release:
+                cache.drop(matcher, name, net[name])
+            count += len(pairs)
+            bar.update(len(pairs))
+    finally:
+        bar.close()
+        store.close()
+    elapsed = time.time() - start
+    logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s); %d images encoded %d times, "
+                "encoder cache peak %.0f MB of %.0f", dist.rank, count, elapsed,
+                count / max(elapsed, 1e-9), len(names), match_plan.encodes(steps),
+                cache.peak_bytes / 2 ** 20, budget / 2 ** 20)
 
 
 def match_batches(job: MatchJob, matcher: CasPMatcher, store: RawStore,

@@ -567,3 +567,38 @@ def test_preprocessor_is_the_matchers_one_picklable_size_rule():
     big = Preprocessor(None, False, m.model.max_side)
     with pytest.raises(ValueError, match="too large for CasP"):
         big(np.zeros((100, 4000), np.uint8), "big")
+
+
+def test_images_encoded_once_match_as_the_pair_forward(warped_pair, exact_shipped):
+    """encode_prepared (one image, the per-image encoders) + match_encoded (the pair stages) give
+    the pair forward's results up to float rounding (the forward encodes both images as one
+    batch of two); a batch of two encoded pairs gives each pair's single result."""
+    from casp_hloc.eval.common import match_agreement
+
+    m = exact_shipped
+    a, b = warped_pair
+    ref = m.match(a, b)
+    (ia, sa), (ib, sb) = m.prepare(a), m.prepare(b)
+    fa, fb = m.encode_prepared(ia), m.encode_prepared(ib)
+    assert set(fa) == {"feat_2x", "feat_4x", "feat_8x", "selfcoc_16x", "selfcoc_32x"}
+    h, w = ia.shape
+    assert sum(t.numel() * t.element_size() for t in fa.values()) == m.feature_bytes((w, h))
+    one = m.match_encoded([(fa, sa, fb, sb)])[0]
+    assert len(ref["scores"]) > 300
+    assert abs(len(one["scores"]) - len(ref["scores"])) <= 0.01 * len(ref["scores"])
+    agree = match_agreement(ref, one)
+    assert agree["within_1"] >= 0.99, agree
+    two = m.match_encoded([(fb, sb, fa, sa), (fa, sa, fb, sb)])
+    assert match_agreement(one, two[1])["within_1"] >= 0.99
+    assert match_agreement(m.match(b, a), two[0])["within_1"] >= 0.99
+
+
+def test_model_mode_names_every_switch(exact_shipped):
+    m = CasPMatcher(resize_max=320)
+    exact = m.model.mode()
+    assert m.model.fuse_repvgg().mode() != exact
+    m.model.fast(False)
+    assert m.model.mode() == exact
+    assert m.model.use_sdpa(True).mode() != exact
+    m.model.fast(False)
+    assert m.model.fast(bf16=False).mode() not in (exact, m.model.fast(bf16=True).mode())

@@ -178,12 +178,52 @@ class CasPMatcher:
         img1 = torch.from_numpy(np.stack([b[2] for b in batch]))[:, None].to(self.device)
         with self._autocast():
             out = self.model({"image0": img0, "image1": img1})
+        return self._results(out, [(b[1], b[3]) for b in batch])
+
+    # ------------------------------------------------------------------ encode once, match often
+    @property
+    def cache_key(self) -> str:
+        """What an image's encoded features depend on besides the image and its size: the
+        weights, every setting that changes results and the model's execution mode (features
+        cached under another key are never reused)."""
+        return self.fingerprint + repr(self.model.mode())
+
+    def feature_bytes(self, size: tuple[int, int]) -> int:
+        """Bytes of one image's encoded features at network size (W, H), float32."""
+        return self.model.feature_bytes(int(size[1]), int(size[0]))
+
+    @torch.inference_mode()
+    def encode_prepared(self, image: np.ndarray) -> dict[str, torch.Tensor]:
+        """One prepared network input (h, w) -> its per-image features on the matcher's
+        device (:meth:`CasP.encode_image`), to be matched by :meth:`match_encoded`."""
+        x = torch.from_numpy(np.ascontiguousarray(image))[None, None].to(self.device)
+        with self._autocast():
+            return self.model.encode_image(x)
+
+    @torch.inference_mode()
+    def match_encoded(self, batch: Sequence[tuple[dict, np.ndarray, dict, np.ndarray]]
+                      ) -> list[dict[str, np.ndarray]]:
+        """Pairs of encoded images (feats0, scale0, feats1, scale1), equal network sizes per
+        side -> the same results as :meth:`match_prepared` of the images (up to float
+        rounding of batched kernels)."""
+        def stack(side: int) -> dict[str, torch.Tensor]:
+            if len(batch) == 1:
+                return batch[0][side]
+            return {k: torch.cat([b[side][k] for b in batch]) for k in batch[0][side]}
+
+        with self._autocast():
+            out = self.model.match_encoded(stack(0), stack(2))
+        return self._results(out, [(b[1], b[3]) for b in batch])
+
+    def _results(self, out: dict, scales: Sequence[tuple[np.ndarray, np.ndarray]]
+                 ) -> list[dict[str, np.ndarray]]:
+        """The model's batched output split per pair, points in original-image pixels."""
         bidx = out["coarse_indices"][0].cpu().numpy()
         p0 = out["points0_subpixel"].float().cpu().numpy()
         p1 = out["points1_subpixel"].float().cpu().numpy()
         sc = out["scores"].float().cpu().numpy()
         results = []
-        for k, (_, s0, _, s1) in enumerate(batch):
+        for k, (s0, s1) in enumerate(scales):
             sel = bidx == k
             if self.conf["official_scaling"]:
                 k0, k1 = p0[sel] * s0, p1[sel] * s1

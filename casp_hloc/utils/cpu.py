@@ -37,6 +37,25 @@ def has_fast_bf16() -> bool:
         return False
 
 
+def describe() -> str:
+    """This CPU for benchmark tables: model name, native bf16 or not, logical cores."""
+    import os
+    import platform
+
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        try:
+            for line in cpuinfo.read_text().splitlines():
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+    bf16 = "native bf16 (AMX / AVX512-BF16)" if has_fast_bf16() else "no native bf16"
+    return f"{model}, {bf16}, {os.cpu_count()} logical cores"
+
+
 def configure_main_threads(num_threads: int | None) -> int:
     """Torch intra-op threads of this process (None = keep torch's default, which follows
     OMP_NUM_THREADS); returns the count in use."""

@@ -243,13 +243,36 @@ class CasP(nn.Module):
 
     def encode_image(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         """The per-image part of the forward (low- and high-level encoders, no pair interaction)
-        of (N, 1, H, W) images -> ``feat_8x`` (N, C8, H/8, W/8), ``selfcoc_16x`` (N, H/16, W/16,
-        D16) and ``selfcoc_32x`` (N, H/32, W/32, D32), as the pair forward computes them."""
+        of (N, 1, H, W) images, as the pair forward computes it for each side:
+
+            feat_2x, feat_4x, feat_8x: (N, C, H/2, W/2), (N, C, H/4, W/4), (N, C8, H/8, W/8)
+            selfcoc_16x, selfcoc_32x:  (N, H/16, W/16, D16), (N, H/32, W/32, D32)
+
+        :meth:`match_encoded` matches two such dicts (an image encoded once serves every pair
+        it is in; the results equal the pair forward's up to float rounding of batched kernels)."""
         self.check_inputs(image, image)
-        x8 = self._encode_chunked(image)[2]
-        pe = self.positional_encoding(*image.shape[2:]).to(x8.dtype)
-        s16, s32 = self.high_level_encoder(x8 + self._pe_window(pe, x8.shape[1:]))
-        return {"feat_8x": x8, "selfcoc_16x": s16, "selfcoc_32x": s32}
+        if self.channels_last:
+            image = image.contiguous(memory_format=torch.channels_last)
+        with self._autocast("low_level_encoder", image):
+            x2, x4, x8 = self._encode_chunked(image)
+        s16, s32 = self._high_level(x8, image.shape[2:])
+        return {"feat_2x": x2, "feat_4x": x4, "feat_8x": x8, "selfcoc_16x": s16,
+                "selfcoc_32x": s32}
+
+    def feature_bytes(self, height: int, width: int) -> int:
+        """Bytes of one image's :meth:`encode_image` output at this input size (float32)."""
+        c2, c4, c8 = self.config["low_level_encoder"]["dim_list"]
+        _, d16, d32 = self.config["high_level_encoder"]["dim_list"]
+        per_level = ((c2, 2), (c4, 4), (c8, 8), (d16, 16), (d32, 32))
+        return 4 * sum(c * (height // s) * (width // s) for c, s in per_level)
+
+    def mode(self) -> tuple:
+        """What of the model's execution changes its outputs besides weights and config: RepVGG
+        fusion, attention kernels, sparse fine fusion, CPU autocast, memory format."""
+        fused = any(m.fused is not None for m in self.modules() if isinstance(m, RepVGGBlock))
+        sdpa = any(m.use_sdpa for m in self.modules() if isinstance(m, AggregatedAttentionBlock))
+        return (fused, sdpa, bool(self.fine_preprocess.sparse), str(self.autocast_dtype),
+                self.autocast_stages, self.channels_last)
 
     def _encode_chunked(self, images: torch.Tensor) -> list[torch.Tensor]:
         n = images.shape[0]
@@ -300,13 +323,36 @@ class CasP(nn.Module):
             image1 = image1.contiguous(memory_format=torch.channels_last)
         out: dict[str, Any] = {}
         x2, x4, x8 = self._encode_into(out, image0, image1)
-        i16 = self._interact_into(out, data, image0, image1, x8)
+        high = (self._high_level(x8[0], image0.shape[2:], data.get("pe_offset0")),
+                self._high_level(x8[1], image1.shape[2:], data.get("pe_offset1")))
+        return self._pair_stages(out, data, x2, x4, x8, high)
+
+    def match_encoded(self, feats0: dict[str, torch.Tensor], feats1: dict[str, torch.Tensor]
+                      ) -> dict[str, Any]:
+        """The pair part of the forward on two :meth:`encode_image` outputs of equal batch size
+        N (image n of ``feats0`` is matched with image n of ``feats1``); the output keys are
+        those of :meth:`forward` (without ``scale0`` / ``scale1``: points in input pixels)."""
+        if feats0["feat_8x"].shape[0] != feats1["feat_8x"].shape[0]:
+            raise ValueError("feats0 and feats1 must have the same batch size")
+        out: dict[str, Any] = {}
+        x2, x4, x8 = ((feats0[k], feats1[k]) for k in ("feat_2x", "feat_4x", "feat_8x"))
+        out.update(feat_2x0=x2[0], feat_2x1=x2[1], feat_4x0=x4[0], feat_4x1=x4[1],
+                   feat_8x0=x8[0], feat_8x1=x8[1])
+        high = ((feats0["selfcoc_16x"], feats0["selfcoc_32x"]),
+                (feats1["selfcoc_16x"], feats1["selfcoc_32x"]))
+        return self._pair_stages(out, {}, x2, x4, x8, high)
+
+    def _pair_stages(self, out: dict, data: dict, x2, x4, x8, high) -> dict[str, Any]:
+        """Everything after the per-image encoders: the 1/16 interaction, the 1/8 matches and the
+        fine stages, from each side's maps (pairs (image0, image1))."""
+        hw0 = tuple(8 * v for v in x8[0].shape[2:])
+        i16 = self._interact_into(out, high, x8)
         coarse = self._match_coarse_into(out, data, x8, i16)
         # point geometry in float32 (float64 in a float64 model) even under autocast: bf16 / fp16
         # would round coordinates >= 256 / 2048 to whole (or coarser) pixels
         pdt = torch.promote_types(x8[0].dtype, torch.float32)
         pts0, pts1 = self._coarse_points_into(out, x8, pdt)
-        self._match_fine_into(out, coarse, x2, x4, x8[0], image0.shape[2:])
+        self._match_fine_into(out, coarse, x2, x4, x8[0], hw0)
         self._points_into(out, data, pts0, pts1, pdt)
         return out
 
@@ -317,22 +363,22 @@ class CasP(nn.Module):
                    feat_8x0=x8_0, feat_8x1=x8_1)
         return (x2_0, x2_1), (x4_0, x4_1), (x8_0, x8_1)
 
-    def _interact_into(self, out: dict, data: dict, image0, image1, x8):
-        """The 1/16 and 1/32 self-attention levels (positional table, RoPE) and the 1/16
-        interaction of the two images; returns the interaction pair."""
-        x8_0, x8_1 = x8
-        pe0 = self.positional_encoding(*image0.shape[2:]).to(x8_0.dtype)
-        pe1 = self.positional_encoding(*image1.shape[2:]).to(x8_1.dtype)
-        high = []
-        for x8_, pe, offset in ((x8_0, pe0, data.get("pe_offset0")), (x8_1, pe1, data.get("pe_offset1"))):
-            with self._autocast("high_level_encoder", x8_):
-                high.append(self.high_level_encoder(x8_ + self._pe_window(pe, x8_.shape[1:], offset)))
+    def _high_level(self, x8: torch.Tensor, hw, offset=None):
+        """The 1/16 and 1/32 self-attention levels of one side's 1/8 maps (the additive
+        positional table read at ``offset``, see :meth:`_pe_window`): (s16, s32) channels last."""
+        pe = self.positional_encoding(*hw).to(x8.dtype)
+        with self._autocast("high_level_encoder", x8):
+            return self.high_level_encoder(x8 + self._pe_window(pe, x8.shape[1:], offset))
+
+    def _interact_into(self, out: dict, high, x8):
+        """The 1/16 interaction of the two images' self-attention levels (RoPE at 1/32);
+        returns the interaction pair."""
         (s16_0, s32_0), (s16_1, s32_1) = high
         out.update(selfcoc_16x0=s16_0.permute(0, 3, 1, 2), selfcoc_32x0=s32_0.permute(0, 3, 1, 2),
                    selfcoc_16x1=s16_1.permute(0, 3, 1, 2), selfcoc_32x1=s32_1.permute(0, 3, 1, 2))
-        rope0 = pe0[: s32_0.shape[1], : s32_0.shape[2]]
-        rope1 = pe1[: s32_1.shape[1], : s32_1.shape[2]]
-        with self._autocast("coarse_module", x8_0):
+        rope0, rope1 = (self.positional_encoding(8 * x.shape[2], 8 * x.shape[3])[
+            : s32.shape[1], : s32.shape[2]].to(x.dtype) for x, s32 in zip(x8, (s32_0, s32_1)))
+        with self._autocast("coarse_module", s16_0):
             i16_0, i16_1 = self.coarse_module(high[0], high[1], rope0, rope1)
         out.update(interaction_16x0=i16_0, interaction_16x1=i16_1)
         return i16_0, i16_1

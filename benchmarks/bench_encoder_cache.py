@@ -1,0 +1,183 @@
+"""The encoder cache of match_pairs on and off, side by side (prints tables).
+
+    python benchmarks/bench_encoder_cache.py pairs [--image_dir D] [--resize_max 640] [--runs 2]
+        [--threads 2] [--budgets 0 2048] [--fast]      # exhaustive pairs of a folder
+    python benchmarks/bench_encoder_cache.py aachen [--runs 1] [--budgets 0 2048]
+        # the mini Aachen pipeline: database step and query step (database reuse), recall
+
+``pairs`` runs ``python -m casp_hloc.match_pairs`` on every exhaustive pair of ``--image_dir``
+(default ``../shared/datasets/sacre_coeur/mapping``, 45 pairs) once per budget and run,
+alternating budgets, each in a fresh process; it reports wall time (whole command and the
+matching stage from its log), pairs/s, the process's peak RSS, and, against the first budget's
+first run: the per-pair match counts and the share of matches of the other runs within 0.05 px
+(a match of one run is paired with the other run's match at the same first keypoint).
+Every table starts with the CPU (model, bf16) and the thread count.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
+IMAGE_EXT = (".jpg", ".jpeg", ".png")
+
+
+def run_child(cmd: list[str], env: dict) -> tuple[float, int, str]:
+    """Run ``cmd``; (wall s, peak RSS of that process in MB, its stderr + stdout)."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
+                            cwd=REPO, text=True)
+    out = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        sys.exit(f"error: {' '.join(cmd)} failed:\n{out[-3000:]}")
+    return wall, usage.ru_maxrss // 1024, out
+
+
+def correspondences(features: Path, matches: Path) -> dict[tuple[str, str], np.ndarray]:
+    """Per pair, (M, 4) matched keypoint coordinates x0, y0, x1, y1 (original pixels)."""
+    result = {}
+    with h5py.File(features, "r") as ff, h5py.File(matches, "r") as fm:
+        for a in fm:
+            for b in fm[a]:
+                m = fm[a][b]["matches0"][()]
+                ok = m >= 0
+                k0, k1 = ff[a]["keypoints"][()], ff[b]["keypoints"][()]
+                result[(a, b)] = np.concatenate([k0[ok], k1[m[ok]]], axis=1)
+    return result
+
+
+def agreement(ref: dict, other: dict, tol: float = 0.05) -> tuple[float, float, float, float]:
+    """(largest relative per-pair count difference, share of ``other``'s matches whose first
+    keypoint has a ``ref`` match with both points within ``tol`` px, the same share with the
+    first keypoint alone equal, largest difference (px) of the second point of those)."""
+    worst, close, same0, total, diff = 0.0, 0, 0, 0, 0.0
+    for pair, c_ref in ref.items():
+        c = other.get(pair, np.zeros((0, 4)))
+        worst = max(worst, abs(len(c) - len(c_ref)) / max(len(c_ref), 1))
+        total += len(c)
+        if not len(c) or not len(c_ref):
+            continue
+        key = {tuple(np.round(r[:2], 3)): r for r in c_ref}
+        for r in c:
+            hit = key.get(tuple(np.round(r[:2], 3)))
+            if hit is not None:
+                same0 += 1
+                d = float(np.abs(hit[2:] - r[2:]).max())
+                close += d <= tol
+                diff = max(diff, d)
+    return worst, close / max(total, 1), same0 / max(total, 1), diff
+
+
+def bench_pairs(args) -> None:
+    from casp_hloc.utils import cpu
+
+    names = sorted(p.name for p in args.image_dir.iterdir() if p.suffix.lower() in IMAGE_EXT)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_cache_"))
+    pairs = tmp / "pairs.txt"
+    pairs.write_text("".join(f"{a} {b}\n" for a, b in itertools.combinations(names, 2)))
+    n_pairs = len(names) * (len(names) - 1) // 2
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    rows, outputs = [], {}
+    for run, budget in itertools.product(range(args.runs), args.budgets):
+        out = tmp / f"b{budget}_r{run}"
+        cmd = [sys.executable, "-m", "casp_hloc.match_pairs", "--image_dir", str(args.image_dir),
+               "--pairs", str(pairs), "--export_dir", str(out), f"model.resize_max={args.resize_max}",
+               f"encoder_cache_mb={budget}", f"num_threads={args.threads}",
+               f"model.fast={args.fast}"] + (["--weights", args.weights] if args.weights else [])
+        wall, rss, log = run_child(cmd, env)
+        stage = re.search(r"matched \d+ pairs in ([\d.]+) s", log)
+        peak = re.search(r"encoder cache peak (\d+) MB", log)
+        outputs.setdefault(budget, []).append(
+            correspondences(out / "feats_matches-casp_sfm.h5", out / "matches-casp_sfm_pairs.h5"))
+        rows.append((budget, run, wall, float(stage.group(1)) if stage else float("nan"), rss,
+                     peak.group(1) if peak else "-"))
+        print(f"  budget {budget} MB run {run}: {wall:.1f} s", flush=True)
+    ref = outputs[args.budgets[0]][0]
+    print(f"\nCPU: {cpu.describe()}; {args.threads} thread(s); {len(names)} images of "
+          f"{args.image_dir}, {n_pairs} exhaustive pairs, resize_max {args.resize_max}, "
+          f"fast={args.fast}\n")
+    print("| encoder_cache_mb | run | command s | matching s | pairs/s | peak RSS MB | cache peak MB "
+          "| max count diff | matches within 0.05 px | same first keypoint | max diff px |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for (budget, run, wall, stage, rss, peak), corr in zip(
+            rows, [outputs[b][r] for b, r in ((row[0], row[1]) for row in rows)]):
+        worst, close, same0, diff = agreement(ref, corr)
+        print(f"| {budget} | {run} | {wall:.1f} | {stage:.1f} | {n_pairs / stage:.2f} | {rss} | "
+              f"{peak} | {100 * worst:.2f} % | {100 * close:.2f} % | {100 * same0:.2f} % | "
+              f"{diff:.2g} |")
+    medians = {b: float(np.median([r[3] for r in rows if r[0] == b])) for b in args.budgets}
+    base = medians[args.budgets[0]]
+    print("\nmedian matching time relative to encoder_cache_mb="
+          f"{args.budgets[0]}: " + ", ".join(f"{b}: {medians[b] / base:.3f}x" for b in args.budgets))
+
+
+def bench_aachen(args) -> None:
+    from casp_hloc.utils import cpu
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_cache_aachen_"))
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    print(f"CPU: {cpu.describe()}; {args.threads} thread(s); mini Aachen (default variant)\n")
+    print("| encoder_cache_mb | run | match_database s (matching stage) | match_queries s "
+          "(matching stage) | total s | peak RSS MB | day recall | night recall |")
+    print("|---:|---:|---:|---:|---:|---:|---|---|")
+    for run, budget in itertools.product(range(args.runs), args.budgets):
+        out = tmp / f"b{budget}_r{run}"
+        cmd = [sys.executable, "-m", "casp_hloc.pipelines.aachen", "--outputs", str(out),
+               f"matcher.encoder_cache_mb={budget}", f"matcher.num_threads={args.threads}"]
+        wall, rss, log = run_child(cmd, env)
+        times = json.loads((out / "timings.json").read_text())
+        recall = json.loads((out / "eval.json").read_text())
+        stage = re.findall(r"Rank 0: matched \d+ pairs in ([\d.]+) s", log) + ["nan", "nan"]
+        print(f"| {budget} | {run} | {times['match_database']:.1f} ({float(stage[0]):.1f}) | "
+              f"{times['match_queries']:.1f} ({float(stage[1]):.1f}) "
+              f"| {wall:.1f} | {rss} | {fmt_recall(recall, 'day')} | {fmt_recall(recall, 'night')} |",
+              flush=True)
+
+
+def fmt_recall(recall: dict, condition: str) -> str:
+    values = recall.get(condition, recall)
+    if isinstance(values, dict):
+        values = list(values.values())
+    return " / ".join(f"{v:.1f}" for v in np.ravel(values))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="mode", required=True)
+    p = sub.add_parser("pairs", help="exhaustive pairs of a folder, cache on / off")
+    p.add_argument("--image_dir", type=Path, default=SACRE_COEUR)
+    p.add_argument("--resize_max", type=int, default=640)
+    p.add_argument("--weights", default=None)
+    p.add_argument("--fast", action="store_true", help="model.fast=True in every run")
+    a = sub.add_parser("aachen", help="the mini Aachen pipeline, cache on / off")
+    for q in (p, a):
+        q.add_argument("--runs", type=int, default=2)
+        q.add_argument("--threads", type=int, default=2)
+        q.add_argument("--budgets", type=float, nargs="+", default=[0, 2048])
+    args = parser.parse_args(argv)
+    args.budgets = [int(b) if float(b).is_integer() else b for b in args.budgets]
+    if args.mode == "pairs":
+        if not args.image_dir.is_dir():
+            sys.exit(f"error: image folder {args.image_dir} not found (give --image_dir)")
+        bench_pairs(args)
+    else:
+        bench_aachen(args)
+
+
+if __name__ == "__main__":
+    main()
