@@ -1,16 +1,18 @@
 """The encoder cache of match_pairs on and off, side by side (prints tables).
 
     python benchmarks/bench_encoder_cache.py pairs [--image_dir D] [--resize_max 640] [--runs 2]
-        [--threads 2] [--budgets 0 2048] [--fast]      # exhaustive pairs of a folder
+        [--threads 2] [--budgets 0 2048] [--modes exact fast]  # exhaustive pairs of a folder
     python benchmarks/bench_encoder_cache.py aachen [--runs 1] [--budgets 0 2048]
         # the mini Aachen pipeline: database step and query step (database reuse), recall
 
 ``pairs`` runs ``python -m casp_hloc.match_pairs`` on every exhaustive pair of ``--image_dir``
-(default ``../shared/datasets/sacre_coeur/mapping``, 45 pairs) once per budget and run,
-alternating budgets, each in a fresh process; it reports wall time (whole command and the
-matching stage from its log), pairs/s, the process's peak RSS, and, against the first budget's
-first run: the per-pair match counts and the share of matches of the other runs within 0.05 px
-(a match of one run is paired with the other run's match at the same first keypoint).
+(default ``../shared/datasets/sacre_coeur/mapping``, 45 pairs) once per mode (``exact``, or
+``fast``: ``model.fast=True``), budget and run, alternating, each in a fresh process; it reports
+wall time (whole command and the matching stage from its log), pairs/s, the process's peak RSS,
+and, against the first row: the per-pair match counts and the share of matches of the other
+runs within 0.05 px (a match of one run is paired with the other run's match at the same first
+keypoint), and the RANSAC inliers of each run's matches (OpenCV fundamental matrix, 1 px,
+confidence 0.9999, fixed seed): their total over the pairs.
 Every table starts with the CPU (model, bf16) and the thread count.
 """
 from __future__ import annotations
@@ -92,38 +94,54 @@ def bench_pairs(args) -> None:
     pairs.write_text("".join(f"{a} {b}\n" for a, b in itertools.combinations(names, 2)))
     n_pairs = len(names) * (len(names) - 1) // 2
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
-    rows, outputs = [], {}
-    for run, budget in itertools.product(range(args.runs), args.budgets):
-        out = tmp / f"b{budget}_r{run}"
+    rows = []
+    for run, mode, budget in itertools.product(range(args.runs), args.modes, args.budgets):
+        out = tmp / f"{mode}_b{budget}_r{run}"
         cmd = [sys.executable, "-m", "casp_hloc.match_pairs", "--image_dir", str(args.image_dir),
                "--pairs", str(pairs), "--export_dir", str(out), f"model.resize_max={args.resize_max}",
                f"encoder_cache_mb={budget}", f"num_threads={args.threads}",
-               f"model.fast={args.fast}"] + (["--weights", args.weights] if args.weights else [])
+               f"model.fast={mode == 'fast'}"] + (["--weights", args.weights] if args.weights else [])
         wall, rss, log = run_child(cmd, env)
         stage = re.search(r"matched \d+ pairs in ([\d.]+) s", log)
         peak = re.search(r"encoder cache peak (\d+) MB", log)
-        outputs.setdefault(budget, []).append(
-            correspondences(out / "feats_matches-casp_sfm.h5", out / "matches-casp_sfm_pairs.h5"))
-        rows.append((budget, run, wall, float(stage.group(1)) if stage else float("nan"), rss,
-                     peak.group(1) if peak else "-"))
-        print(f"  budget {budget} MB run {run}: {wall:.1f} s", flush=True)
-    ref = outputs[args.budgets[0]][0]
+        corr = correspondences(out / "feats_matches-casp_sfm.h5", out / "matches-casp_sfm_pairs.h5")
+        rows.append({"mode": mode, "budget": budget, "run": run, "wall": wall, "corr": corr,
+                     "stage": float(stage.group(1)) if stage else float("nan"), "rss": rss,
+                     "peak": peak.group(1) if peak else "-", "inliers": inliers(corr)})
+        print(f"  {mode} budget {budget} MB run {run}: {wall:.1f} s", flush=True)
+    ref = rows[0]["corr"]
     print(f"\nCPU: {cpu.describe()}; {args.threads} thread(s); {len(names)} images of "
-          f"{args.image_dir}, {n_pairs} exhaustive pairs, resize_max {args.resize_max}, "
-          f"fast={args.fast}\n")
-    print("| encoder_cache_mb | run | command s | matching s | pairs/s | peak RSS MB | cache peak MB "
-          "| max count diff | matches within 0.05 px | same first keypoint | max diff px |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for (budget, run, wall, stage, rss, peak), corr in zip(
-            rows, [outputs[b][r] for b, r in ((row[0], row[1]) for row in rows)]):
-        worst, close, same0, diff = agreement(ref, corr)
-        print(f"| {budget} | {run} | {wall:.1f} | {stage:.1f} | {n_pairs / stage:.2f} | {rss} | "
-              f"{peak} | {100 * worst:.2f} % | {100 * close:.2f} % | {100 * same0:.2f} % | "
-              f"{diff:.2g} |")
-    medians = {b: float(np.median([r[3] for r in rows if r[0] == b])) for b in args.budgets}
-    base = medians[args.budgets[0]]
-    print("\nmedian matching time relative to encoder_cache_mb="
-          f"{args.budgets[0]}: " + ", ".join(f"{b}: {medians[b] / base:.3f}x" for b in args.budgets))
+          f"{args.image_dir}, {n_pairs} exhaustive pairs, resize_max {args.resize_max}\n")
+    print("| mode | encoder_cache_mb | run | command s | matching s | pairs/s | peak RSS MB | "
+          "cache peak MB | matches | RANSAC inliers | max count diff | matches within 0.05 px | "
+          "same first keypoint | max diff px |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        worst, close, same0, diff = agreement(ref, r["corr"])
+        print(f"| {r['mode']} | {r['budget']} | {r['run']} | {r['wall']:.1f} | {r['stage']:.1f} | "
+              f"{n_pairs / r['stage']:.2f} | {r['rss']} | {r['peak']} | "
+              f"{sum(len(c) for c in r['corr'].values())} | {r['inliers']} | {100 * worst:.2f} % | "
+              f"{100 * close:.2f} % | {100 * same0:.2f} % | {diff:.2g} |")
+    first = (rows[0]["mode"], rows[0]["budget"])
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["mode"], r["budget"]), []).append(r["stage"])
+    base = float(np.median(groups[first]))
+    print(f"\nmedian matching time relative to {first[0]}, encoder_cache_mb={first[1]}: " +
+          ", ".join(f"{m} {b}: {np.median(v) / base:.3f}x" for (m, b), v in groups.items()))
+
+
+def inliers(corr: dict) -> int:
+    """Total RANSAC inliers (fundamental matrix, 1 px, fixed seed) over the pairs."""
+    import cv2
+
+    cv2.setRNGSeed(0)
+    total = 0
+    for c in corr.values():
+        if len(c) >= 8:
+            _, mask = cv2.findFundamentalMat(c[:, :2], c[:, 2:], cv2.FM_RANSAC, 1.0, 0.9999)
+            total += int(mask.sum()) if mask is not None else 0
+    return total
 
 
 def bench_aachen(args) -> None:
@@ -163,7 +181,8 @@ def main(argv=None) -> None:
     p.add_argument("--image_dir", type=Path, default=SACRE_COEUR)
     p.add_argument("--resize_max", type=int, default=640)
     p.add_argument("--weights", default=None)
-    p.add_argument("--fast", action="store_true", help="model.fast=True in every run")
+    p.add_argument("--modes", nargs="+", default=["exact"], choices=["exact", "fast"],
+                   help="exact: the official forward; fast: model.fast=True")
     a = sub.add_parser("aachen", help="the mini Aachen pipeline, cache on / off")
     for q in (p, a):
         q.add_argument("--runs", type=int, default=2)

@@ -33,8 +33,9 @@ SACRE_COEUR = REPO.parent / "shared" / "datasets" / "sacre_coeur" / "mapping"
 
 
 def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (shared), " \
-           f"python {platform.python_version()}"
+    from casp_hloc.utils import cpu
+
+    return f"{cpu.describe()}, python {platform.python_version()}"
 
 
 # --------------------------------------------------------------------------- precision

@@ -356,6 +356,9 @@ def main() -> None:
         for kind, cmd in jobs:
             print(kind, " ".join(cmd[1:]))
         return
+    from casp_hloc.utils import cpu
+
+    print(f"CPU: {cpu.describe()}; {args.threads} thread(s)")
     _run_jobs(jobs, args)
 
 

@@ -104,10 +104,19 @@ def run_sift(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -
     return {**row, **stats, **accuracy(best, gt), "status": "ok"}
 
 
-def run_casp(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -> dict:
+CASP_VARIANTS = {  # method -> match_pairs conf overrides
+    "casp": {},                                   # the preset (fast mode, encoder cache on)
+    "casp_exact": {"model": {"fast": False}},     # the official float32 forward, cache on
+    "casp_nocache": {"model": {"fast": False}, "encoder_cache_mb": 0},  # the release before
+}
+
+
+def run_casp(images: Path, out: Path, gt: dict | None, args, cam: dict | None,
+             variant: str = "casp") -> dict:
     from casp_hloc import match_pairs
     matcher = merge(match_pairs.confs[args.matcher_conf],
                     {"model": {"resize_max": args.resize_max}} if args.resize_max else {})
+    matcher = merge(matcher, CASP_VARIANTS[variant])
     conf = {"matcher": matcher, "num_threads": args.num_threads}
     kw = {}
     if cam is not None:
@@ -240,10 +249,12 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--datasets", nargs="+",
                    default=["sacre_coeur", "fountain-P11", "Herz-Jesus-P8"])
     p.add_argument("--methods", nargs="+", default=["sift", "casp"],
-                   choices=["sift", "sift_h5", "colmap_sift_h5", "casp"],
+                   choices=["sift", "sift_h5", "colmap_sift_h5", *CASP_VARIANTS],
                    help="sift: COLMAP's pipeline; sift_h5: OpenCV SIFT h5 files through our "
                         "reconstruct (the import route CasP uses); colmap_sift_h5: COLMAP SIFT h5 "
-                        "files (casp_hloc.match_sift) through it; casp: CasP matches")
+                        "files (casp_hloc.match_sift) through it; casp: CasP matches (the preset: "
+                        "fast mode, encoder cache); casp_exact: model.fast=False; casp_nocache: "
+                        "model.fast=False encoder_cache_mb=0 (the path before the cache)")
     p.add_argument("--weights", default=None, help="CasP weights (name or path); default: shipped")
     p.add_argument("--matcher_conf", default="casp_sfm", help="match_pairs preset for CasP")
     p.add_argument("--resize_max", type=int, default=None, help="override the matcher's resize_max")
@@ -256,7 +267,11 @@ def main(argv=None) -> list[dict]:
         print(f"{SHARED} is not available: nothing to benchmark")
         return []
     args.outputs.mkdir(parents=True, exist_ok=True)
-    skip_casp = weights_available(args.weights) if "casp" in args.methods else None
+    from casp_hloc.utils import cpu
+
+    print(f"CPU: {cpu.describe()}; {args.num_threads} thread(s)")
+    skip_casp = (weights_available(args.weights)
+                 if any(m in CASP_VARIANTS for m in args.methods) else None)
     if skip_casp:
         print(f"CasP half skipped: {skip_casp}")
     rows = []
@@ -266,18 +281,19 @@ def main(argv=None) -> list[dict]:
         cam = gt_camera(gt_dir) if (args.known_intrinsics and gt_dir is not None) else None
         n_images = len(list_images(images))
         for method in args.methods:
-            if method == "casp" and skip_casp:
+            if method in CASP_VARIANTS and skip_casp:
                 continue
             out = args.outputs / ds / method
             if out.exists():
                 shutil.rmtree(out)
             logger.info("=== %s / %s ===", ds, method)
-            fn = {"sift": run_sift, "sift_h5": run_sift_h5, "casp": run_casp,
-                  "colmap_sift_h5": lambda *a: run_sift_h5(*a, colmap_sift=True)}[method]
+            fn = {"sift": run_sift, "sift_h5": run_sift_h5,
+                  "colmap_sift_h5": lambda *a: run_sift_h5(*a, colmap_sift=True),
+                  **{v: (lambda *a, v=v: run_casp(*a, variant=v)) for v in CASP_VARIANTS}}[method]
             row = fn(images, out, gt, args, cam)
             row.update(dataset=ds, method=method, num_images_dataset=n_images,
-                       weights=args.weights if method == "casp" else None,
-                       resize_max=args.resize_max if method == "casp" else None,
+                       weights=args.weights if method in CASP_VARIANTS else None,
+                       resize_max=args.resize_max if method in CASP_VARIANTS else None,
                        known_intrinsics=cam is not None)
             rows.append(row)
             print_table([row])

@@ -86,8 +86,13 @@ default_conf: dict[str, Any] = {
 
 
 def _preset(output: str, model: dict, merge_conf: dict, max_kps: int | None, **extra) -> dict:
-    return merge(default_conf, {"output": output, "model": model, "merge": merge_conf,
-                                "max_kps": max_kps, **extra})
+    # every preset runs CasP's fast mode (fused RepVGG, SDPA, sparse fine fusion, channels_last,
+    # bf16 only on CPUs with native bf16): measured against the exact mode on the pipelines'
+    # outcomes (Strecha SfM, mini Aachen / InLoc, sacre_coeur inliers) it agrees within
+    # run-to-run noise (benchmarks/RESULTS.md, "Fast mode"); model.fast=False is the official
+    # float32 forward, bit for bit
+    return merge(default_conf, {"output": output, "model": {"fast": True, **model},
+                                "merge": merge_conf, "max_kps": max_kps, **extra})
 
 
 confs: dict[str, dict] = {

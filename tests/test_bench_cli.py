@@ -61,3 +61,28 @@ def test_gpu_script_help_dry_run_and_bad_argument(tmp_path):
     assert any("--batch 4" in l and "--variant bf16" in l for l in rows)
     out = _run(["bash", str(GPU), "--bogus"])
     assert out.returncode == 2 and "unknown argument" in out.stderr
+
+
+def test_encoder_cache_and_stage_benchmarks_help_and_a_tiny_stage_table(tmp_path):
+    for name in ("bench_encoder_cache.py", "bench_stages.py"):
+        out = _run([sys.executable, str(REPO / "benchmarks" / name), "--help"])
+        assert out.returncode == 0 and "usage" in out.stdout, out.stderr
+    out = _run([sys.executable, str(REPO / "benchmarks" / "bench_encoder_cache.py"), "pairs",
+                "--image_dir", str(tmp_path / "none")])
+    assert out.returncode == 1 and out.stderr.startswith("error:") and "not found" in out.stderr
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    images = []
+    for i in range(2):
+        images.append(tmp_path / f"{i}.png")
+        cv2.imwrite(str(images[-1]), (rng.random((96, 128)) * 255).astype(np.uint8))
+    out = _run([sys.executable, str(REPO / "benchmarks" / "bench_stages.py"), "--weights", "random",
+                "--images", *map(str, images), "--size", "128", "--runs", "1", "--threads", "1", "--threshold", "0",
+                "--variants", "exact", "fast_fp32"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.startswith("CPU: ") and "bf16" in out.stdout.splitlines()[0]
+    for stage in ("low_level_encoder", "high_level_encoder", "coarse_module", "coarse_matching",
+                  "fine_preprocess"):
+        assert out.stdout.count(f"| {stage} |") == 2

@@ -45,13 +45,16 @@ def test_matching_runs_with_the_configured_threads(tmp_path, monkeypatch, thread
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.jpg b.jpg\n")
     seen = []
-    original = match_raw.match_batches
 
-    def spy(*args, **kwargs):
-        seen.append(torch.get_num_threads())
-        return original(*args, **kwargs)
+    def spy_on(original):
+        def spy(*args, **kwargs):
+            seen.append(torch.get_num_threads())
+            return original(*args, **kwargs)
+        return spy
 
-    monkeypatch.setattr(match_raw, "match_batches", spy)
+    # the matching loop with and without the encoder cache
+    for name in ("match_batches", "match_batches_cached"):
+        monkeypatch.setattr(match_raw, name, spy_on(getattr(match_raw, name)))
     torch.set_num_threads(3 - threads)  # the other count: the run must change it
     match_pairs.main(small_conf(num_threads=threads), pairs, tmp_path / "images",
                      tmp_path / "out", weights="random")
