@@ -124,6 +124,9 @@ def main(argv=None) -> list[dict]:
 
     io.write_text(args.outputs / "retrieval.json", json.dumps(rows, indent=1))
     ks, t = args.k, args.pair_seconds
+    from casp_hloc.utils import cpu
+
+    print(f"CPU: {cpu.describe()}")
     print("| scene | images | covisible pairs (rule) | exhaustive pairs | "
           + " | ".join(f"top-{k}: pairs / precision / recall of the {k} best / recall of all"
                        for k in ks) + " | descriptors (s) |"

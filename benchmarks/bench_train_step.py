@@ -94,6 +94,9 @@ def main(argv=None) -> list[dict]:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = []
+    from casp_hloc.utils import cpu
+
+    print(f"CPU: {cpu.describe()}")
     print(f"| variant | crop | batch | s/step | pairs/s | warm-up s |  ({args.threads} threads, "
           f"median of {args.steps} steps)")
     print("|---|---|---|---|---|---|")

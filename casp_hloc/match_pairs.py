@@ -12,7 +12,8 @@ Steps: :func:`main` plans one :class:`~casp_hloc.match_job.MatchJob` (pairs, fed
 outputs) after checking the existing outputs and that every image exists and decodes (all
 problems listed before any matching); :func:`run` then calls the two stages:
 (1) :mod:`casp_hloc.match_raw`, pairs -> raw store: deterministic batches of pairs whose network
-sizes agree, images decoded and resized by DataLoader workers while the model runs, raw results
+sizes agree, each image encoded once while its pairs run (the encoder cache, in an order planned
+by :mod:`casp_hloc.match_plan`), images decoded and resized by DataLoader workers, raw results
 appended to a crash-safe store next to the matches file (``<matches>.raw/``) and fsync'ed per
 batch, so a rerun skips finished batches; (2) :mod:`casp_hloc.match_write`, raw store -> outputs:
 the raw matches merged into per-image keypoints (:mod:`casp_hloc.merge_keypoints`) in temporary
