@@ -4,6 +4,8 @@
         [--threads 2] [--budgets 0 2048] [--modes exact fast]  # exhaustive pairs of a folder
     python benchmarks/bench_encoder_cache.py aachen [--runs 1] [--budgets 0 2048]
         # the mini Aachen pipeline: database step and query step (database reuse), recall
+    python benchmarks/bench_encoder_cache.py plan [--budgets 2048 8192]
+        # the plan alone on Aachen-sized synthetic pair lists: planning time, encodes
 
 ``pairs`` runs ``python -m casp_hloc.match_pairs`` on every exhaustive pair of ``--image_dir``
 (default ``../shared/datasets/sacre_coeur/mapping``, 45 pairs) once per mode (``exact``, or
@@ -167,6 +169,38 @@ def bench_aachen(args) -> None:
               flush=True)
 
 
+def bench_plan(args) -> None:
+    """Planning time and encodes for Aachen-sized pair lists (synthetic, seeded): the query step
+    (1015 queries x 50 of 4328 database images, retrieved from windows of 200 neighbours) and
+    covisibility pairs (4328 images x 20 partners within 60 places of each other)."""
+    from casp_hloc import match_plan as mp
+
+    rng = np.random.default_rng(0)
+    queries = []
+    for q in range(1015):
+        c = int(rng.integers(0, 4328))
+        for d in rng.choice(np.arange(c - 100, c + 100) % 4328, 50, replace=False):
+            queries.append((f"q{q}", f"db{d}"))
+    covis = sorted({tuple(sorted((f"db{i}", f"db{(i + int(d)) % 4328}")))
+                    for i in range(4328) for d in rng.integers(1, 60, 20)})
+    per_image = 73 << 20  # lite features of a 1024 x 768 image
+    print("| pair list | pairs | images | encoder_cache_mb | plan s | encodes (plan) | "
+          "encodes (file order) | encodes without the cache |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    for label, pairs in (("query step", queries), ("covisibility", covis)):
+        cost = {n: per_image for p in pairs for n in p}
+        for budget_mb in args.budgets:
+            budget = int(budget_mb) << 20
+            t = time.perf_counter()
+            batches = mp.plan_batches(pairs, lambda p: 0, 4, cost, budget)
+            steps = mp.plan_steps(batches, pairs, cost, budget)
+            took = time.perf_counter() - t
+            plain = mp.plan_steps(mp.batches_in_order(range(len(pairs)), lambda p: 0, 4), pairs,
+                                  cost, budget)
+            print(f"| {label} | {len(pairs)} | {len(cost)} | {budget_mb} | {took:.1f} | "
+                  f"{mp.encodes(steps)} | {mp.encodes(plain)} | {2 * len(pairs)} |", flush=True)
+
+
 def fmt_recall(recall: dict, condition: str) -> str:
     values = recall.get(condition, recall)
     if isinstance(values, dict):
@@ -184,13 +218,17 @@ def main(argv=None) -> None:
     p.add_argument("--modes", nargs="+", default=["exact"], choices=["exact", "fast"],
                    help="exact: the official forward; fast: model.fast=True")
     a = sub.add_parser("aachen", help="the mini Aachen pipeline, cache on / off")
+    pl = sub.add_parser("plan", help="the plan alone on Aachen-sized synthetic pair lists")
+    pl.add_argument("--budgets", type=float, nargs="+", default=[2048, 8192])
     for q in (p, a):
         q.add_argument("--runs", type=int, default=2)
         q.add_argument("--threads", type=int, default=2)
         q.add_argument("--budgets", type=float, nargs="+", default=[0, 2048])
     args = parser.parse_args(argv)
     args.budgets = [int(b) if float(b).is_integer() else b for b in args.budgets]
-    if args.mode == "pairs":
+    if args.mode == "plan":
+        bench_plan(args)
+    elif args.mode == "pairs":
         if not args.image_dir.is_dir():
             sys.exit(f"error: image folder {args.image_dir} not found (give --image_dir)")
         bench_pairs(args)

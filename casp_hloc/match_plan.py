@@ -9,7 +9,8 @@ features while pairs that contain it are matched. This module makes that pay:
    whose two images are cached first, else the image that completes the most pairs with the
    cached ones (a query's database images, a new view of an exhaustive set), else the next pair
    in file order; when the cache is full, the cached image with the fewest pairs left goes.
-2. :func:`batches_in_order` cuts that order into batches of pairs whose network sizes agree.
+2. :func:`batches_in_order` cuts that order into batches of pairs whose network sizes agree;
+   :func:`plan_batches` keeps the file order instead when it needs fewer encodings.
 3. :func:`shard` gives each torchrun rank a contiguous run of batches (pairs sharing images stay
    on one rank).
 4. :func:`plan_steps` simulates the cache over the batches under the byte budget: before a batch,
@@ -201,6 +202,17 @@ def plan_steps(batches: Sequence[Sequence[int]], pairs: Sequence[Pair],
             used -= cached.pop(name)
         steps.append(Step(tuple(batch), tuple(drop), tuple(new), tuple(release)))
     return steps
+
+
+def plan_batches(pairs: Sequence[Pair], size_key: Callable[[int], Hashable], batch_size: int,
+                 cost: Mapping[str, int], budget: int) -> list[list[int]]:
+    """The batches of ``pairs`` that need the fewest encodings under ``budget``: those of
+    :func:`reuse_order`, or of the file order when it does better (a pairs file sorted along a
+    sequence already is a good order); ties go to the reuse order."""
+    capacity = budget // max(max(cost.values(), default=1), 1)
+    candidates = [batches_in_order(reuse_order(pairs, capacity), size_key, batch_size),
+                  batches_in_order(range(len(pairs)), size_key, batch_size)]
+    return min(candidates, key=lambda b: encodes(plan_steps(b, pairs, cost, budget)))
 
 
 def _images(batch: Sequence[int], pairs: Sequence[Pair]) -> list[str]:

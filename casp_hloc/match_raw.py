@@ -155,10 +155,9 @@ def cache_budget(conf) -> int:
 def reuse_batches(pairs: Sequence[Pair], net: dict, batch_size: int, matcher: CasPMatcher,
                   budget: int) -> list[list[int]]:
     """Batches of ``pairs`` in the encoder cache's reuse order (:mod:`casp_hloc.match_plan`)."""
-    largest = max(matcher.feature_bytes(net[n]) for p in pairs for n in p)
-    order = match_plan.reuse_order(pairs, budget // largest)
-    return match_plan.batches_in_order(
-        order, lambda p: (net[pairs[p][0]], net[pairs[p][1]]), batch_size)
+    cost = {n: matcher.feature_bytes(net[n]) for p in pairs for n in p}
+    return match_plan.plan_batches(pairs, lambda p: (net[pairs[p][0]], net[pairs[p][1]]),
+                                   batch_size, cost, budget)
 
 
 def match(job: MatchJob, matcher: CasPMatcher) -> RawStore:

@@ -138,3 +138,21 @@ def test_empty_pair_list():
     assert reuse_order([], 4) == []
     assert batches_in_order([], lambda p: 0, 4) == []
     assert plan_steps([], [], {}, 10) == []
+
+
+@pytest.mark.parametrize("kind", ["retrieval", "chain"])
+def test_plan_batches_take_the_order_with_fewer_encodes(kind):
+    from casp_hloc.match_plan import plan_batches
+
+    if kind == "retrieval":
+        pairs = retrieval(30, 50, 6)
+    else:  # a pairs file sorted along a sequence: each image with its next 5
+        pairs = [(f"i{a:03d}", f"i{b:03d}") for a in range(60) for b in range(a + 1, min(60, a + 6))]
+    cost = {n: 1 for p in pairs for n in p}
+    chosen = encodes(plan_steps(plan_batches(pairs, lambda p: 0, 2, cost, 8), pairs, cost, 8))
+    file_order = encodes(plan_steps(batches_in_order(range(len(pairs)), lambda p: 0, 2), pairs,
+                                    cost, 8))
+    reuse = encodes(plan_steps(batches_in_order(reuse_order(pairs, 8), lambda p: 0, 2), pairs,
+                               cost, 8))
+    assert chosen == min(file_order, reuse)
+    assert chosen <= len(cost) * 1.6
