@@ -184,6 +184,33 @@ def match(job: MatchJob, matcher: CasPMatcher) -> RawStore:
     return store
 
 
+class _Commits:
+    """Appends each batch's raw results to this rank's log of the store and makes it durable,
+    with progress counted in pairs; ``report`` logs the rate once every batch is done."""
+
+    def __init__(self, store: RawStore, rank: int, total: int):
+        self.store, self.rank, self.count, self.start = store, rank, 0, time.time()
+        store.open_writer(rank)
+        self.bar = tqdm(total=total, desc="match pairs", unit="pair", disable=rank != 0,
+                        mininterval=2)
+
+    def batch(self, pairs: Sequence[Pair], results: Sequence[dict], scales: Sequence) -> None:
+        for (a, b), res, (s0, s1) in zip(pairs, results, scales):
+            self.store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"], s0, s1)
+        self.store.commit()  # the batch is durable: a kill now loses nothing of it
+        self.count += len(pairs)
+        self.bar.update(len(pairs))
+
+    def close(self) -> None:
+        self.bar.close()
+        self.store.close()
+
+    def report(self, extra: str = "") -> None:
+        elapsed = time.time() - self.start
+        logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s)%s", self.rank, self.count,
+                    elapsed, self.count / max(elapsed, 1e-9), extra)
+
+
 def match_batches_cached(job: MatchJob, matcher: CasPMatcher, store: RawStore,
                          batches: list[list[int]], net: dict, budget: int) -> None:
     """``batches`` with each image encoded once while its pairs run (the plan's drops keep the
@@ -191,11 +218,8 @@ def match_batches_cached(job: MatchJob, matcher: CasPMatcher, store: RawStore,
     names = {n for b in batches for p in b for n in job.fed[p]}
     steps = match_plan.plan_steps(batches, job.fed,
                                   {n: matcher.feature_bytes(net[n]) for n in names}, budget)
-    dist, cache, scales = job.dist, FeatureCache(), {}
-    start, count = time.time(), 0
-    store.open_writer(dist.rank)
-    bar = tqdm(total=sum(len(b) for b in batches), desc="match pairs", unit="pair",
-               disable=dist.rank != 0, mininterval=2)
+    cache, scales = FeatureCache(), {}
+    commits = _Commits(store, job.dist.rank, sum(len(b) for b in batches))
     try:
         for t, decoded in iterate(_StepDataset(steps, job.image_dir, matcher.preprocessor),
                                   int(job.conf["num_workers"]), _PRELOAD):
@@ -211,46 +235,25 @@ def match_batches_cached(job: MatchJob, matcher: CasPMatcher, store: RawStore,
                 raise RuntimeError(f"Internal error: the encoder cache plan lost an image of step {t}")
             results = matcher.match_encoded([(feats[a], scales[a], feats[b], scales[b])
                                              for a, b in pairs])
-            for (a, b), res in zip(pairs, results):
-                store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"],
-                             scales[a], scales[b])
-            store.commit()  # the batch is durable: a kill now loses nothing of it
+            commits.batch(pairs, results, [(scales[a], scales[b]) for a, b in pairs])
             for name in step.release:
                 cache.drop(matcher, name, net[name])
-            count += len(pairs)
-            bar.update(len(pairs))
     finally:
-        bar.close()
-        store.close()
-    elapsed = time.time() - start
-    logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s); %d images encoded %d times, "
-                "encoder cache peak %.0f MB of %.0f", dist.rank, count, elapsed,
-                count / max(elapsed, 1e-9), len(names), match_plan.encodes(steps),
-                cache.peak_bytes / 2 ** 20, budget / 2 ** 20)
+        commits.close()
+    commits.report(f"; {len(names)} images encoded {match_plan.encodes(steps)} times, encoder "
+                   f"cache peak {cache.peak_bytes / 2 ** 20:.0f} MB of {budget / 2 ** 20:.0f}")
 
 
 def match_batches(job: MatchJob, matcher: CasPMatcher, store: RawStore,
                   batches: list[list[int]]) -> None:
     """Run the network over ``batches`` (indices into ``job.fed``), one durable commit each."""
     dataset = _BatchDataset(batches, job.fed, job.image_dir, matcher.preprocessor)
-    dist = job.dist
-    start = time.time()
-    count = 0
-    store.open_writer(dist.rank)
-    bar = tqdm(total=sum(len(b) for b in batches), desc="match pairs", unit="pair",
-               disable=dist.rank != 0, mininterval=2)
+    commits = _Commits(store, job.dist.rank, sum(len(b) for b in batches))
     try:
         for items in iterate(dataset, int(job.conf["num_workers"]), _PRELOAD):
             results = matcher.match_prepared([it[1:] for it in items])
-            for (p, _, s0, _, s1), res in zip(items, results):
-                a, b = job.fed[p]
-                store.append(a, b, res["keypoints0"], res["keypoints1"], res["scores"], s0, s1)
-            store.commit()  # the batch is durable: a kill now loses nothing of it
-            count += len(items)
-            bar.update(len(items))
+            commits.batch([job.fed[it[0]] for it in items], results,
+                          [(it[2], it[4]) for it in items])
     finally:
-        bar.close()
-        store.close()
-    elapsed = time.time() - start
-    logger.info("Rank %d: matched %d pairs in %.1f s (%.2f pairs/s)", dist.rank, count, elapsed,
-                count / max(elapsed, 1e-9))
+        commits.close()
+    commits.report()
