@@ -68,6 +68,7 @@ def test_two_ranks_identical_to_one_process(single):
     proc = torchrun(root, pairs, out, "keep_raw=True")
     log, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, log[-3000:]
+    assert "images encoded" in log  # the default path: the encoder cache, contiguous shards
     raw = out / (matches.name + ".raw")
     parts = sorted(p.name for p in raw.glob("part-*.bin"))
     assert parts == ["part-00000.bin", "part-00001.bin"]  # each rank wrote its own shard

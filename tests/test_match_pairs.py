@@ -144,6 +144,7 @@ def test_kill9_then_resume_is_identical(scene, tmp_path, caplog):
     finally:
         logging.getLogger("casp_hloc").removeHandler(caplog.handler)
     assert "pairs done before" in caplog.text and "(0 pairs done before)" not in caplog.text
+    assert "images encoded" in caplog.text  # resumed with the encoder cache (the default)
     assert f2.read_bytes() == feats.read_bytes()
     assert m2.read_bytes() == matches.read_bytes()
 
