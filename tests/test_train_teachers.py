@@ -74,11 +74,11 @@ def test_distill_heads_shapes_loss_and_learning():
     first = None
     for _ in range(60):
         loss = heads({8: s8.detach(), 16: s16}, target)[8]
-        first = float(loss) if first is None else first
+        first = float(loss.detach()) if first is None else first
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.3 * first
+    assert float(loss.detach()) < 0.3 * first
     with pytest.raises(ValueError, match="8 and/or 16"):
         teachers.DistillHeads({4: 3}, 6)
 
