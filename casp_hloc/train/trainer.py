@@ -180,7 +180,7 @@ def distillation_loss(teacher, heads, data: dict, out: dict, dconf: dict, logs: 
     for s, v in losses.items():
         logs[f"dist{s}"] = float(v.detach())
     total = sum(losses.values())
-    logs["loss"] = logs["loss"] + dconf["weight"] * float(total)
+    logs["loss"] = logs["loss"] + dconf["weight"] * float(total.detach())
     return dconf["weight"] * total
 
 
