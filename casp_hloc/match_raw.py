@@ -154,7 +154,8 @@ def cache_budget(conf) -> int:
 
 def reuse_batches(pairs: Sequence[Pair], net: dict, batch_size: int, matcher: CasPMatcher,
                   budget: int) -> list[list[int]]:
-    """Batches of ``pairs`` in the encoder cache's reuse order (:mod:`casp_hloc.match_plan`)."""
+    """Batches of ``pairs`` for the encoder cache: the reuse order, or the file order when it
+    needs fewer encodings (:func:`casp_hloc.match_plan.plan_batches`)."""
     cost = {n: matcher.feature_bytes(net[n]) for p in pairs for n in p}
     return match_plan.plan_batches(pairs, lambda p: (net[pairs[p][0]], net[pairs[p][1]]),
                                    batch_size, cost, budget)
