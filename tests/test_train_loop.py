@@ -115,6 +115,24 @@ def test_export_records_the_train_size_it_was_trained_with(photos, tmp_path):
     assert load_checkpoint(tmp_path / "a" / "latest_fp16.pth")[1]["train_size"] == 96
 
 
+def test_keep_steps_keeps_the_weights_of_those_steps(photos, tmp_path):
+    """keep_steps (for a learning curve) keeps the weights of exactly those steps, across a
+    resume: step 1 equals a run stopped there (warm-up of one step: the same rate whatever
+    max_steps), the last step equals the final checkpoint."""
+    conf = merge(default_conf, {**TINY, "keep_steps": [1, 3, 4, 7]})
+    main(conf, photos, tmp_path / "a", max_steps=2, num_threads=1)
+    last = main(conf, photos, tmp_path / "a", max_steps=4, resume=True, num_threads=1)
+    kept = sorted(p.name for p in (tmp_path / "a" / "keep").iterdir())
+    assert kept == ["step_000001.pth", "step_000003.pth", "step_000004.pth"]  # 7: past max_steps
+    once = main(conf, photos, tmp_path / "b", max_steps=1, num_threads=1)
+    for step, ckpt in ((1, once), (4, last)):
+        sd, meta = load_checkpoint(tmp_path / "a" / "keep" / f"step_{step:06d}.pth")
+        assert meta["step"] == step and meta["train_size"] == 64
+        for k, v in _weights(ckpt).items():
+            torch.testing.assert_close(sd[k], v.half().to(sd[k].dtype) if v.is_floating_point() else v,
+                                       rtol=0, atol=0, msg=k)
+
+
 def test_position_offsets_are_a_pure_function_of_the_step(photos, tmp_path):
     conf = merge(default_conf, {**TINY, "position_offset": 5})
     assert pe_offsets(0, merge(default_conf, TINY)) == {}

@@ -63,6 +63,8 @@ default_conf = {
     "log_every": 10,
     "checkpoint_every_s": 600.0,
     "checkpoint_every_steps": None,
+    "keep_steps": [],  # steps whose fp16 weights are also kept as run_dir/keep/step_NNNNNN.pth
+                       # (checkpoints for a learning curve; last.pt is overwritten)
 }
 
 confs = {
@@ -362,6 +364,14 @@ class TrainRun:
                      self.run_dir / "latest_fp16.pth")
         logger.info("Saved checkpoint at step %d to %s", self.step, self.ckpt_path)
 
+    def keep(self) -> Path:
+        """The fp16 weights of the current step, kept as ``keep/step_NNNNNN.pth`` (atomic)."""
+        path = self.run_dir / "keep" / f"step_{self.step:06d}.pth"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_atomic(weights_file(self.model.state_dict(), weights_metadata(self.conf, self.step)), path)
+        logger.info("Kept the weights of step %d as %s", self.step, path)
+        return path
+
     def prepare(self) -> None:
         """AMP for the device, frozen modules, training mode."""
         self.amp_dtype, self.scaler = amp_setup(self.conf, self.dev)
@@ -418,6 +428,7 @@ def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | N
     acc: dict[str, list[float]] = {}
     pbar = tqdm(total=conf["max_steps"], initial=run.step, desc="train", mininterval=5.0)
     batches = step_batches(dataset, conf, run.step)
+    keep_steps = {int(k) for k in conf["keep_steps"]}
     with open(run.run_dir / "log.jsonl", "a") as log_f, sigterm_flag() as stop:
         try:
             while run.step < conf["max_steps"]:
@@ -442,6 +453,8 @@ def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | N
                     pbar.set_postfix(loss=rec["loss"], l8=rec["l8"], acc8=rec.get("acc8", 0.0))
                     logger.debug("step %d %s", step, rec)
                     acc = {}
+                if step in keep_steps:
+                    run.keep()
                 due_t = time.time() - last_ckpt_time > conf["checkpoint_every_s"]
                 due_s = conf["checkpoint_every_steps"] and step - last_ckpt_step >= conf["checkpoint_every_steps"]
                 if due_t or due_s:
