@@ -96,6 +96,47 @@ def test_aachen_reference_model_and_ground_truth(root):
     assert all(r in dbn for _, r in pairs)
 
 
+def test_aachen_v1_0_layout_and_nvm_model(tmp_path):
+    """The v1.0 mini dataset: exactly hloc's datasets/aachen layout (images/images_upright, the
+    NVM model and database_intrinsics.txt, no sequence frames), and an NVM whose cameras are
+    the views and whose measurements are the model points' projections, centred."""
+    from casp_hloc.datasets import nvm
+
+    ds = mini_aachen.main(dataset_root=tmp_path, variant="small_v1_0")
+    v = mini_aachen.VARIANTS["small_v1_0"]
+    _, db, day, night = mini_aachen.build_views(v)
+    expected = {f"images/images_upright/{x.name}" for x in db + day + night}
+    expected |= {aachen.NVM_MODEL, aachen.NVM_INTRINSICS,
+                 "queries/day_time_queries_with_intrinsics.txt",
+                 "queries/night_time_queries_with_intrinsics.txt",
+                 f"pairs/pairs-query-gt{v.num_retrieved}.txt", "ground_truth/poses_day.txt",
+                 "ground_truth/poses_night.txt", MANIFEST}
+    assert _files(ds) == expected
+    assert all(x.name.startswith("db/") for x in db)
+    layout = aachen.check_layout(ds, version="1.0")
+    assert layout["images"] == ds / "images/images_upright" and layout["model"] is None
+    model = nvm.read_nvm(ds / aachen.NVM_MODEL)
+    assert layout["num_points3D"] == model.num_points == read_manifest(ds)["num_points3D"] > 100
+    assert [c.name for c in model.cameras] == [x.name for x in db]
+    intr = dict(parse_image_list(ds / aachen.NVM_INTRINSICS))
+    for i, (c, x) in enumerate(zip(model.cameras, db)):
+        np.testing.assert_allclose(c.R, x.R, atol=1e-12)
+        np.testing.assert_allclose(c.t, x.t, atol=1e-12)
+        assert c.focal == x.K[0, 0] and c.radial == 0.0
+        np.testing.assert_allclose(intr[x.name]["params"], [x.K[0, 0], x.K[0, 2], x.K[1, 2], 0])
+        sel = model.obs_image == i
+        xy, _ = project(model.xyz[model.obs_point[sel]], x.K, x.R, x.t)  # hloc convention
+        centred = xy + 0.5 - np.array([x.width, x.height]) / 2
+        err = np.linalg.norm(centred - model.obs_xy[sel], axis=1)
+        assert np.median(err) < 0.6 and err.max() < 2.5  # the 0.3 px noise of the tracks
+    # the checker names what v1.0 misses
+    (ds / aachen.NVM_MODEL).unlink()
+    with pytest.raises(FileNotFoundError, match="aachen_cvpr2018_db.nvm"):
+        aachen.check_layout(ds, version="1.0")
+    with pytest.raises(ValueError, match="Unknown Aachen version"):
+        aachen.check_layout(ds, version="2.0")
+
+
 def test_night_queries_are_darker(root):
     import cv2
     images = root / "mini_aachen_small" / "images_upright"

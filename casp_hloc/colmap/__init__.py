@@ -33,11 +33,13 @@ pycolmap 4.2 pitfalls handled here:
 """
 from .cameras import camera_to_dict, check_camera_params, make_camera
 from .database import (CAMERA_MODES, camera_mode_name, create_database_from_model, database_stats,
+                       image_and_camera_ids,
                        import_images, import_keypoints, import_matches, verified_pairs)
 from .mapping import incremental_mapping, triangulate_points
 from .mapping_log import mapping_failure_reason, mapping_log_summary
 from .model import (INVALID_ID, ImageData, Reconstruction, SfMModel, covisibility,
-                    is_reconstruction, model_stats, read_model, write_model)
+                    is_reconstruction, model_stats, read_model, reprojection_errors, write_model,
+                    write_model_with_points)
 from .pose import estimate_absolute_pose
 from .sift import sift_extractor
 from .verification import verify_matches, verify_with_known_poses
@@ -47,11 +49,12 @@ __all__ = [
     "CAMERA_MODES", "INVALID_ID", "TESTED_PYCOLMAP", "ImageData", "SfMModel", "camera_to_dict",
     "check_camera_params",
     "captured_log", "check_version", "colmap_logging", "covisibility",
-    "create_database_from_model", "database_stats", "estimate_absolute_pose", "import_images",
+    "create_database_from_model", "database_stats", "estimate_absolute_pose", "image_and_camera_ids",
+    "import_images",
     "import_keypoints", "import_matches", "incremental_mapping", "make_camera",
     "mapping_failure_reason", "mapping_log_summary", "model_stats", "read_model",
-    "Reconstruction", "is_reconstruction", "camera_mode_name",
+    "Reconstruction", "is_reconstruction", "camera_mode_name", "reprojection_errors",
     "sift_extractor", "triangulate_points", "verified_pairs", "verify_matches",
     "verify_with_known_poses",
-    "write_model",
+    "write_model", "write_model_with_points",
 ]

@@ -187,3 +187,13 @@ def verified_pairs(database_path: str | Path, min_inliers: int = 1) -> dict[tupl
             a, b = (names[i] for i in pycolmap.pair_id_to_image_pair(pair_id))
             out[(a, b) if a < b else (b, a)] = int(n)
     return out
+
+
+def image_and_camera_ids(database_path: str | Path) -> dict[str, tuple[int, int]]:
+    """{image name: (image_id, camera_id)} of a COLMAP database (e.g. hloc's ``aachen.db``, whose
+    ids a converted reference model keeps)."""
+    database_path = Path(database_path)
+    if not database_path.is_file():
+        raise FileNotFoundError(f"COLMAP database does not exist: {database_path}")
+    with pycolmap.Database.open(str(database_path)) as db:
+        return {im.name: (int(im.image_id), int(im.camera_id)) for im in db.read_all_images()}

@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 
 from ..utils.pixels import colmap_to_hloc
-from .cameras import camera_to_dict, make_camera, pose_from_rigid, rigid_from_pose
+from .cameras import camera_to_dict, make_camera, pose_from_rigid, rigid_from_pose, to_colmap
 
 INVALID_ID = -1
 
@@ -190,6 +190,73 @@ def write_model(output_dir: str | Path, cameras: Mapping[int, Mapping],
     output_dir.mkdir(parents=True, exist_ok=True)
     (rec.write_text if text else rec.write)(str(output_dir))
     return output_dir
+
+
+def write_model_with_points(output_dir: str | Path, cameras: Mapping[int, Mapping],
+                            images: Iterable[ImageData], xyz: np.ndarray,
+                            colors: np.ndarray | None = None, text: bool = False
+                            ) -> tuple[Path, np.ndarray]:
+    """Write a full model: ``cameras`` {camera_id: camera dict}; ``images`` with poses,
+    keypoints ``xys`` (hloc convention) and ``point3D_ids`` (index into ``xyz`` (P,3), -1 =
+    none); 3D point ``k`` gets id ``k + 1`` and the track of every keypoint naming it (its
+    stored error is its mean reprojection error). Returns ``(output_dir, errors)``: the
+    reprojection error (px) of every observation, image by image."""
+    rec = pycolmap.Reconstruction()
+    pycams = {}
+    for cid, cam in cameras.items():
+        pycams[cid] = make_camera(cam, cid)
+        rec.add_camera_with_trivial_rig(pycams[cid])
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    colors = np.zeros((len(xyz), 3), np.uint8) if colors is None else np.asarray(colors, np.uint8)
+    tracks: list[list[tuple[int, int]]] = [[] for _ in range(len(xyz))]
+    seen, errors = set(), []
+    for im in images:
+        if im.camera_id not in cameras:
+            raise ValueError(f"Image '{im.name}' refers to unknown camera {im.camera_id}")
+        if im.name in seen:
+            raise ValueError(f"Duplicate image name '{im.name}'")
+        seen.add(im.name)
+        xys = to_colmap(np.asarray(im.xys, np.float64).reshape(-1, 2))
+        pids = np.asarray(im.point3D_ids, np.int64).reshape(-1)
+        image = pycolmap.Image(name=str(im.name), camera_id=int(im.camera_id),
+                               image_id=int(im.image_id),
+                               points2D=pycolmap.Point2DList([pycolmap.Point2D(xy) for xy in xys]))
+        rec.add_image_with_trivial_frame(image, rigid_from_pose(im.R, im.t))
+        observed = np.flatnonzero(pids != INVALID_ID)
+        for idx in observed:
+            tracks[pids[idx]].append((int(im.image_id), int(idx)))
+        if len(observed):
+            Xc = xyz[pids[observed]] @ np.asarray(im.R).T + np.asarray(im.t).reshape(1, 3)
+            proj = np.asarray(pycams[im.camera_id].img_from_cam(Xc))
+            errors.append(np.linalg.norm(proj - xys[observed], axis=1))
+    for k, track in enumerate(tracks):
+        if track:
+            tr = pycolmap.Track()
+            tr.add_elements([pycolmap.TrackElement(i, j) for i, j in track])
+            rec.add_point3D_with_id(k + 1, pycolmap.Point3D(xyz=xyz[k], track=tr, color=colors[k]))
+    rec.update_point_3d_errors()
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (rec.write_text if text else rec.write)(str(output_dir))
+    return output_dir, (np.concatenate(errors) if errors else np.zeros(0))
+
+
+def reprojection_errors(model) -> np.ndarray:
+    """The reprojection error (px) of every observation of a model (a directory or a
+    ``pycolmap.Reconstruction``), in no particular order."""
+    rec = model if is_reconstruction(model) else open_reconstruction(Path(model))
+    out = []
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        obs = im.get_observation_points2D()
+        if not obs:
+            continue
+        xy = np.array([p.xy for p in obs], np.float64)
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in obs], np.float64)
+        proj = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X)
+        out.append(np.linalg.norm(np.asarray(proj) - xy, axis=1))
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def model_stats(model) -> dict:

@@ -16,6 +16,11 @@ noise (like a SIFT model: it only provides poses, intrinsics and covisibility).
 Variants for tests: ``small`` (6 database images, 2 day + 2 night queries, 160x120 px),
 ``small_poses_only`` (the same with a reference model of poses only: no 3D or 2D points, as
 from a rig or another tool) and ``small_day_only`` (no night queries: an empty night list).
+Aachen v1.0 variants (``v1_0``, the default of :mod:`casp_hloc.pipelines.aachen_v1_0`, and
+``small_v1_0``) write the v1.0 layout of the same scene: ``images/images_upright/`` without
+sequence frames and the reference model as ``3D-models/aachen_cvpr2018_db.nvm`` (our own NVM
+writer, :mod:`casp_hloc.datasets.nvm`) with ``database_intrinsics.txt``;
+``small_v1_0_nvm_only`` leaves the intrinsics file out.
 Pixel convention: keypoints are handled in the hloc convention (pixel centres at integers);
 camera parameters are COLMAP's (principal point (W/2, H/2) for a centred camera).
 """
@@ -26,12 +31,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .aachen import IMAGE_DIRS, MODEL_DIR, QUERY_LISTS
+from .aachen import IMAGE_DIRS, MODEL_DIR, NVM_INTRINSICS, NVM_MODEL, QUERY_LISTS
+from .nvm import NVMCamera, NVMModel, write_nvm
 from .common import (build_variant, default_root, generated_by, generator_parser,
                      overlap_scores, photometric, write_colmap_binary, write_image, write_lines,
                      write_pose_file)
 from ..utils.cli import print_main, run as run_cli_main
 from ..utils.parsers import write_pairs
+from ..utils.pixels import hloc_to_colmap
 
 GENERATOR_VERSION = 1
 GENERATOR_ID = "casp_hloc.datasets.aachen"  # the manifest's generator id (kept: caches stay valid)
@@ -50,6 +57,8 @@ class Variant:
     num_retrieved: int       # db images per query in the retrieval-style pairs file
     seed: int = 0
     model_points: bool = True  # False: the reference model has poses only (no 3D points)
+    version: str = "1.1"       # "1.0": the v1.0 layout (NVM reference model, images/images_upright)
+    intrinsics_file: bool = True  # v1.0: write 3D-models/database_intrinsics.txt
 
 
 VARIANTS = {
@@ -62,12 +71,45 @@ VARIANTS = {
                                 model_points=False),
     # tests: the same, without night queries (an empty night list)
     "small_day_only": Variant((160, 120), (160, 120), (158, 118), 6, 1, 2, 0, 1500, 3),
+    # Aachen v1.0 (python -m casp_hloc.pipelines.aachen_v1_0): the same scene, the reference
+    # model as a VisualSfM NVM file with database_intrinsics.txt, no sequence frames
+    "v1_0": Variant((320, 240), (320, 240), (317, 238), 12, 0, 4, 4, 4000, 4, version="1.0"),
+    "small_v1_0": Variant((160, 120), (160, 120), (158, 118), 6, 0, 2, 2, 1500, 3, version="1.0"),
+    # tests: v1.0 without database_intrinsics.txt (cameras from the NVM and the image sizes)
+    "small_v1_0_nvm_only": Variant((160, 120), (160, 120), (158, 118), 6, 0, 2, 2, 1500, 3,
+                                   version="1.0", intrinsics_file=False),
 }
+
+
+def variants(version: str) -> list[str]:
+    """The variant names of one Aachen version ("1.1" or "1.0")."""
+    return [k for k, v in VARIANTS.items() if v.version == version]
 
 
 def dataset_dir(root: Path | None = None, variant: str = "default") -> Path:
     root = default_root() if root is None else Path(root)
     return root / ("mini_aachen" if variant == "default" else f"mini_aachen_{variant}")
+
+
+def _write_nvm(out: Path, db, tracks, colors, variant: Variant) -> int:
+    """The v1.0 reference model: an NVM file of the database views and the tracks' points
+    (measurements centred on the image centre, no distortion: the images are pinhole renders),
+    and ``database_intrinsics.txt`` when the variant has it; returns the number of points."""
+    obs = [(pid, i, k, kp[k]) for i, (kp, ids) in enumerate(zip(tracks.keypoints, tracks.point_ids))
+           for k, pid in enumerate(ids)] if variant.model_points else []
+    used = sorted({o[0] for o in obs})
+    index = {pid: j for j, pid in enumerate(used)}
+    centre = [np.array([v.width, v.height]) / 2.0 for v in db]  # COLMAP convention
+    cameras = [NVMCamera(v.name, float(v.K[0, 0]), v.R, -v.R.T @ v.t, 0.0) for v in db]
+    xy = np.array([hloc_to_colmap(o[3][None])[0] - centre[o[1]] for o in obs]).reshape(-1, 2)
+    model = NVMModel(cameras, tracks.points3D[used].reshape(-1, 3),
+                     np.array([colors[pid] for pid in used], np.uint8).reshape(-1, 3),
+                     np.array([index[o[0]] for o in obs], np.int64),
+                     np.array([o[1] for o in obs], np.int64), np.array([o[2] for o in obs], np.int64), xy)
+    write_nvm(out / NVM_MODEL, model)
+    if variant.intrinsics_file:
+        write_lines(out / NVM_INTRINSICS, [_camera_line(v) for v in db])
+    return len(used)
 
 
 def _views(rng, n, angles_deg, radius, height, size, fov, prefix_fn, jitter=0.15):
@@ -135,7 +177,7 @@ def generate(out: Path, variant: Variant) -> dict:
     scene, db, day, night = build_views(variant)
     n_db = len(db)
     rng = np.random.default_rng(variant.seed + 1)  # photometric changes
-    images = out / IMAGE_DIRS[0]
+    images = out / IMAGE_DIRS[0 if variant.version == "1.1" else 1]
 
     # database images + reference model (poses, intrinsics, points for covisibility)
     db_images = []
@@ -171,7 +213,12 @@ def generate(out: Path, variant: Variant) -> dict:
                        "track": [(i + 1, k) for i, k in track]})
     if not variant.model_points:
         points = []
-    write_colmap_binary(out / MODEL_DIR, cameras, model_images, points)
+    if variant.version == "1.0":
+        num_points = _write_nvm(out, db, tracks, {p["point3D_id"] - 1: p["rgb"] for p in points},
+                                variant)
+    else:
+        write_colmap_binary(out / MODEL_DIR, cameras, model_images, points)
+        num_points = len(points)
 
     # queries: images, intrinsics lists, ground truth, retrieval-style pairs
     pairs, gt = [], {}
@@ -199,7 +246,7 @@ def generate(out: Path, variant: Variant) -> dict:
     write_pairs(out / pairs_file, pairs)
     return {"query_pairs": pairs_file, "ground_truth": gt,
             "num_db": n_db, "num_queries": {"day": len(day), "night": len(night)},
-            "num_points3D": len(points)}
+            "num_points3D": num_points}
 
 
 def main(dataset_root: Path | None = None, variant: str = "default",

@@ -1,14 +1,21 @@
-"""Aachen Day-Night v1.1 with CasP: covisibility pairs, matching, triangulation, localization.
+"""Aachen Day-Night v1.1 (and v1.0) with CasP: covisibility pairs, matching, triangulation, localization.
 
     python -m casp_hloc.pipelines.aachen          # embedded mini dataset, prints recall
     python -m casp_hloc.pipelines.aachen --dataset datasets/aachen_v1.1 \\
         --outputs outputs/aachen_v1.1 --query_pairs pairs/aachen_v1.1/pairs-query-netvlad50.txt
+
+Aachen v1.0 (the original Aachen Day-Night, an NVM reference model) runs the same steps with
+``version="1.0"``: ``python -m casp_hloc.pipelines.aachen_v1_0``.
 
 Steps (each resumes: it is skipped, or only finishes the missing part, when its output exists
 with the same conf; another conf refuses unless --overwrite):
 
 1. ``check_dataset``: the layout (:func:`casp_hloc.datasets.aachen.check_layout`) and every image
    named by the query lists and the query pairs file, before any matching;
+   (v1.0 then ``convert_nvm``: ``3D-models/aachen_cvpr2018_db.nvm`` with
+   ``database_intrinsics.txt`` when present -> the COLMAP model ``sfm_sift/``, checked by
+   reprojecting the NVM's own observations, :mod:`casp_hloc.colmap_from_nvm`; it is the
+   reference model of the next steps);
 2. ``covisibility_pairs``: top-``num_covis`` covisible database pairs of the reference model
    ``3D-models/aachen_v_1_1`` -> ``pairs-db-covis<num_covis>.txt``; a reference model without 3D
    points (poses only, e.g. from a rig or another tool) gets pairs from the poses instead
@@ -44,8 +51,8 @@ import logging
 from pathlib import Path
 from typing import Mapping
 
-from .. import (localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses, triangulation,
-               viz_3d)
+from .. import (colmap_from_nvm, localize_sfm, match_pairs, pairs_from_covisibility, pairs_from_poses,
+               triangulation, viz_3d)
 from ..conf import merge
 from ..datasets import aachen as aachen_ds, mini_aachen
 from ..utils.parsers import parse_image_list, parse_pairs, shown, write_pairs
@@ -57,6 +64,7 @@ from ..utils.cli import run as run_cli_main
 logger = logging.getLogger("casp_hloc")
 
 DEFAULT_OUTPUTS = Path("outputs/aachen")
+DEFAULT_OUTPUTS_V1_0 = Path("outputs/aachen_v1.0")
 
 confs: dict[str, dict] = {
     # the real dataset: match_pairs' casp_aachen preset (1024 px, 2x2-node cells, 8192 kps per
@@ -87,8 +95,8 @@ def resolve_conf(conf: str | Mapping | None, mini: bool) -> tuple[str, dict]:
     return common.resolve_conf(confs, conf, mini, "casp_aachen_mini", "casp_aachen", "Aachen")
 
 
-def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
-                 ) -> dict[str, Path]:
+def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path,
+                 version: str = "1.1") -> dict[str, Path]:
     """Every file the pipeline writes, from the resolved conf (stable across runs)."""
     outputs = Path(outputs)
     out = conf["matcher"]["output"]
@@ -102,7 +110,8 @@ def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
         "sfm": outputs / "sfm_casp",
         "query_features": outputs / f"feats_{out}_query.h5",
         "loc_matches": outputs / f"{out}_{Path(query_pairs).stem}.h5",
-        "results": outputs / f"Aachen-v1.1_casp_hloc_{tag}_{loc_tag}.txt",
+        "reference": outputs / "sfm_sift",  # v1.0: the NVM model converted
+        "results": outputs / f"Aachen-v{version}_casp_hloc_{tag}_{loc_tag}.txt",
         "view": outputs / "localized.html",
         "eval": outputs / "eval.json",
         "timings": outputs / "timings.json",
@@ -110,17 +119,39 @@ def output_paths(outputs: Path, conf: Mapping, num_covis: int, query_pairs: Path
     }
 
 
-def _resolve_dataset(dataset, dataset_root, variant, timer: StepTimer) -> tuple[Path, dict | None]:
-    return common.resolve_dataset(
+def _resolve_dataset(dataset, dataset_root, variant, version: str, timer: StepTimer
+                     ) -> tuple[Path, dict | None]:
+    if variant not in mini_aachen.variants(version):
+        raise ValueError(f"The mini dataset variant {variant!r} is not an Aachen v{version} one; "
+                         f"choose from {mini_aachen.variants(version)}")
+    dataset, manifest = common.resolve_dataset(
         dataset, lambda: mini_aachen.main(dataset_root=dataset_root, variant=variant),
         mini_aachen.GENERATOR_ID, "Aachen", timer)
+    made_for = (manifest or {}).get("params", {}).get("version", "1.1")
+    if manifest is not None and made_for != version:
+        raise ValueError(f"{dataset} is a mini Aachen v{made_for} dataset, not a v{version} one")
+    return dataset, manifest
 
 
-def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict, list, Path]:
+def _convert_nvm(layout: dict, paths: dict, overwrite: bool, timer: StepTimer) -> None:
+    """v1.0: the NVM reference model as a COLMAP model (``sfm_sift/``), which becomes
+    ``layout["model"]`` (skipped when an earlier run converted it)."""
+    reference = paths["reference"]
+    if (reference / colmap_from_nvm.CONVERSION_RECORD).is_file() and not overwrite:
+        timer.skip("convert_nvm")
+    else:
+        with timer.step("convert_nvm"):
+            colmap_from_nvm.main(layout["nvm"], layout["intrinsics"], output=reference,
+                                 image_dir=layout["images"])
+    layout["model"] = reference
+
+
+def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path, version: str = "1.1"
+                  ) -> tuple[dict, list, Path]:
     """Layout, the day + night query lists, and the query pairs restricted to listed queries
     (hloc's netvlad50 file names 1,040 query images, the lists 1,015: the extra ones would only
     cost matching time, or stop the run if their images are absent)."""
-    layout = aachen_ds.check_layout(dataset)
+    layout = aachen_ds.check_layout(dataset, version)
     if not Path(query_pairs).is_file():
         raise FileNotFoundError(f"Query pairs file does not exist: {query_pairs}")
     queries = []
@@ -134,7 +165,7 @@ def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict
     if layout["num_points3D"] == 0:
         logger.warning("The reference model %s has no 3D points (poses only): the database pairs "
                        "are chosen from the camera poses (casp_hloc.pairs_from_poses) instead of "
-                       "covisibility.", layout["model"])
+                       "covisibility.", layout["model"] or layout["nvm"])
     listed = {n for n, _ in queries}
     pairs = parse_pairs(query_pairs)
     kept = [p for p in pairs if p[0] in listed]
@@ -157,8 +188,8 @@ def _check_inputs(dataset: Path, query_pairs: Path, outputs: Path) -> tuple[dict
 def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis: int | None = None,
          query_pairs: Path | None = None, conf: str | Mapping | None = None,
          weights: str | None = None, overwrite: bool = False, dataset_root: Path | None = None,
-         variant: str = "default") -> Path:
-    """Run the Aachen v1.1 pipeline and return the submission (poses) file.
+         variant: str | None = None, version: str = "1.1") -> Path:
+    """Run the Aachen v1.1 (or v1.0) pipeline and return the submission (poses) file.
 
     Args:
         outputs: output folder (created).
@@ -171,12 +202,17 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
             None = ``casp_aachen_mini`` on the mini dataset, ``casp_aachen`` otherwise.
         weights: CasP weights (None = shipped default; a path, a name, or "random" for tests).
         overwrite: redo every step (outputs made with another conf are otherwise refused).
+        variant: the mini dataset's variant (None: ``default`` for v1.1, ``v1_0`` for v1.0).
+        version: ``"1.1"`` or ``"1.0"`` (the v1.0 layout, its NVM model converted first).
     """
+    if version not in aachen_ds.VERSIONS:
+        raise ValueError(f"Unknown Aachen version {version!r}; choose from {aachen_ds.VERSIONS}")
+    variant = variant or ("default" if version == "1.1" else "v1_0")
     check_single_process("pipelines/aachen/README.md")
     outputs = Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
     timer = StepTimer(outputs / "timings.json")
-    dataset, manifest = _resolve_dataset(dataset, dataset_root, variant, timer)
+    dataset, manifest = _resolve_dataset(dataset, dataset_root, variant, version, timer)
     name, conf = resolve_conf(conf, manifest is not None)
     num_covis = int(conf["num_covis"] if num_covis is None else num_covis)
     if num_covis < 1:
@@ -189,14 +225,17 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
                              "pairs/aachen_v1.1/pairs-query-netvlad50.txt")
         query_pairs = dataset / manifest["query_pairs"]
     query_pairs = Path(query_pairs)
-    paths = output_paths(outputs, conf, num_covis, query_pairs)
+    paths = output_paths(outputs, conf, num_covis, query_pairs, version)
 
     with timer.step("check_dataset"):
-        layout, queries, loc_pairs = _check_inputs(dataset, query_pairs, outputs)
-    check_run_record(paths["record"], {"conf": conf, "preset": name, "dataset": str(dataset),
-                                       "query_pairs": str(query_pairs), "weights": weights},
+        layout, queries, loc_pairs = _check_inputs(dataset, query_pairs, outputs, version)
+    record = {"conf": conf, "preset": name, "dataset": str(dataset),
+              "query_pairs": str(query_pairs), "weights": weights}
+    check_run_record(paths["record"], record if version == "1.1" else {**record, "version": version},
                      overwrite)
-    logger.info("Aachen pipeline (conf %s) on %s -> %s", name, dataset, outputs)
+    logger.info("Aachen v%s pipeline (conf %s) on %s -> %s", version, name, dataset, outputs)
+    if version == "1.0":
+        _convert_nvm(layout, paths, overwrite, timer)
 
     if paths["sfm_pairs"].exists() and not overwrite:
         timer.skip("covisibility_pairs")
@@ -234,30 +273,42 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
                           overwrite=overwrite)
     with timer.step("view"):
         viz_3d.main(paths["sfm"], paths["view"], poses=paths["results"])
-    return finish(timer, paths["results"], "Aachen Day-Night v1.1", "aachen", dataset, manifest, paths["eval"])
+    return finish(timer, paths["results"], f"Aachen Day-Night v{version}", "aachen", dataset,
+                  manifest, paths["eval"])
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(version: str = "1.1") -> argparse.ArgumentParser:
+    """The CLI of ``python -m casp_hloc.pipelines.aachen`` (v1.1) or ``.aachen_v1_0``."""
+    v10 = version == "1.0"
     parser = argparse.ArgumentParser(
-        prog="python -m casp_hloc.pipelines.aachen", description=__doc__.split("\n")[0],
+        prog="python -m casp_hloc.pipelines." + ("aachen_v1_0" if v10 else "aachen"),
+        description=f"Aachen Day-Night v{version} with CasP: covisibility pairs, matching, "
+                    "triangulation, localization.",
         epilog="key=value arguments (anywhere on the command line) override the conf, e.g. matcher.model.threshold=0.3 "
                "matcher.batch_size=8 localization.ransac.max_error=12. Without --dataset the "
                "embedded mini dataset is used (generated on first use) and recall is printed.")
     parser.add_argument("--dataset", type=Path, default=None,
-                        help="Aachen v1.1 root (images_upright/, 3D-models/aachen_v_1_1/, "
-                             "queries/); default: the embedded mini dataset")
+                        help=("Aachen v1.0 root (images/images_upright/, 3D-models/"
+                              "aachen_cvpr2018_db.nvm [+ database_intrinsics.txt], queries/)" if v10
+                              else "Aachen v1.1 root (images_upright/, 3D-models/aachen_v_1_1/, "
+                                   "queries/)") + "; default: the embedded mini dataset")
     parser.add_argument("--num_covis", type=int, default=None,
                         help="covisible database pairs per image "
                              "(default: the conf's, 20; mini: 4)")
     parser.add_argument("--query_pairs", type=Path, default=None,
                         help="retrieval pairs 'query db', e.g. hloc's pairs-query-netvlad50.txt "
                              "(required with --dataset)")
-    add_common_arguments(parser, DEFAULT_OUTPUTS, confs, mini_aachen.VARIANTS, "casp_aachen_mini", "casp_aachen")
+    add_common_arguments(parser, DEFAULT_OUTPUTS_V1_0 if v10 else DEFAULT_OUTPUTS, confs,
+                         mini_aachen.variants(version), "casp_aachen_mini", "casp_aachen",
+                         default_variant="v1_0" if v10 else "default")
     return parser
 
 
-def cli(argv=None) -> Path:
-    return pipeline_cli(build_parser(), main, resolve_conf, mini_aachen.is_mini, "aachen", argv)
+def cli(argv=None, version: str = "1.1") -> Path:
+    def run(**kw) -> Path:
+        return main(**kw, version=version)
+
+    return pipeline_cli(build_parser(version), run, resolve_conf, mini_aachen.is_mini, "aachen", argv)
 
 
 if __name__ == "__main__":

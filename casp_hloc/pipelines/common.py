@@ -170,7 +170,7 @@ def finish(timer: StepTimer, results: Path, benchmark: str, kind: str, dataset: 
 
 
 def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_conf: str,
-                         full_conf: str) -> None:
+                         full_conf: str, default_variant: str = "default") -> None:
     """Arguments both pipeline CLIs share (their ``main`` keywords of the same names)."""
     parser.add_argument("--outputs", type=Path, default=default_outputs,
                         help="output folder, default: %(default)s")
@@ -181,21 +181,23 @@ def add_common_arguments(parser, default_outputs: Path, confs, variants, mini_co
     parser.add_argument("--overwrite", action="store_true", help="redo every step")
     parser.add_argument("--dataset_root", "--dataset-root", type=Path, default=None,
                         help="where the embedded dataset is cached (default: <repo>/datasets)")
-    parser.add_argument("--variant", default="default", choices=list(variants),
+    parser.add_argument("--variant", default=default_variant, choices=list(variants),
                         help="size of the embedded dataset, default: %(default)s")
     parser.add_argument("overrides", nargs="*", default=[], help="conf overrides key.sub=value")
 
 
-def pipeline_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None) -> Path:
+def pipeline_cli(parser, main, resolve_conf, is_mini, kind: str, argv=None,
+                 report: Callable[[Any, dict], None] | None = None) -> Path:
     """Parse ``argv``, fold trailing ``key=value`` overrides into the resolved preset, run
-    ``main`` and print the summary."""
+    ``main`` and print the summary (``report(result, args)`` when given, else
+    :func:`print_summary`)."""
     def conf_with_overrides(args: dict, overrides: dict) -> None:
         if overrides:
             mini = args["dataset"] is None or is_mini(args["dataset"])
             _, base = resolve_conf(args["conf"], mini)
             args["conf"] = merge(base, overrides)
 
-    def report(results: Path, args: dict) -> None:
+    def summary(results: Path, args: dict) -> None:
         print_summary(results, Path(args["outputs"]), THRESHOLDS[kind])
 
-    return run_cli(parser, main, conf_with_overrides, report, argv)
+    return run_cli(parser, main, conf_with_overrides, report or summary, argv)
