@@ -147,6 +147,8 @@ def main(nvm: Path, intrinsics: Path | None = None, database: Path | None = None
             f"{'of ' + str(intrinsics) if intrinsics else 'from the images'} do not fit the NVM "
             "measurements (other image sizes or another camera model?)")
     io.write_json(tmp / CONVERSION_RECORD, stats, end="\n", indent=2)
+    for f in tmp.iterdir():  # pycolmap's files, durable before the rename
+        io.fsync_file(f)
     if output.exists():
         shutil.rmtree(output)
     io.replace(tmp, output)
