@@ -86,3 +86,43 @@ def test_encoder_cache_and_stage_benchmarks_help_and_a_tiny_stage_table(tmp_path
     for stage in ("low_level_encoder", "high_level_encoder", "coarse_module", "coarse_matching",
                   "fine_preprocess"):
         assert out.stdout.count(f"| {stage} |") == 2
+
+
+def test_nvm_benchmark_tiny():
+    out = _run([sys.executable, str(REPO / "benchmarks" / "bench_nvm.py"), "--scale", "0.002"])
+    assert out.returncode == 0, out.stderr
+    row = [line for line in out.stdout.splitlines() if line.startswith("| 8 |")]
+    assert row, out.stdout  # 4328 * 0.002 = 8 cameras
+    assert row[0].split("|")[-2].strip() == "0"  # exact measurements reproject exactly
+
+
+def test_learning_curve_fit_plot_and_estimate(tmp_path):
+    """Runs on a known line AUC@10 = 5 + 10 log10(steps) give back that line and the step
+    count where it crosses SIFT's AUC@10; a flat curve gives no estimate."""
+    import json
+    import math
+
+    import plot_learning_curve as plc
+
+    def run(step, auc10):
+        path = tmp_path / f"{step}_{auc10}.json"
+        m = {"casp": {"auc@3": 0.0, "auc@5": 1.0, "auc@10": auc10, "precision@5": 0.3, "correct@5": 50},
+             "sift": {"auc@3": 15.0, "auc@5": 23.0, "auc@10": 33.4, "precision@5": 0.5, "correct@5": 300}}
+        path.write_text(json.dumps({"label": f"s{step}", "parts": {"cmp": {"methods": m}}}))
+        return f"{step}:{path}"
+
+    steps = [100, 300, 1000, 3000]
+    rows = plc.read_runs([run(s, 5 + 10 * math.log10(s)) for s in steps])
+    est = plc.estimate(rows, 33.4, 0)
+    assert abs(est["slope_per_decade"] - 10) < 1e-9 and abs(est["intercept"] - 5) < 1e-9
+    assert abs(math.log10(est["steps_to_target"]) - 2.84) < 1e-9
+    assert est["steps_low"] <= est["steps_to_target"] <= est["steps_high"]
+    flat = plc.read_runs([run(s, 12.0 + (0.5 if i % 2 else -0.5)) for i, s in enumerate(steps)])
+    assert "steps_to_target" not in plc.estimate(flat, 33.4, 0)
+    svg = plc.svg(rows, tmp_path / "c.svg").read_text()
+    assert svg.startswith("<svg") and svg.count("<circle") == 2 * len(steps) and "OpenCV SIFT" in svg
+    out = _run([sys.executable, str(REPO / "benchmarks" / "plot_learning_curve.py"), "--runs",
+                run(100, 25.0), run(1000, 35.0), run(10000, 45.0), "--seconds_per_step", "3600",
+                "--out", str(tmp_path / "d.svg")])
+    assert out.returncode == 0, out.stderr
+    assert "compute to reach SIFT's AUC@10: 692 core-hours" in out.stdout  # 10^2.84 steps x 1 h
