@@ -34,7 +34,7 @@ from . import colmap
 from .datasets import nvm as nvm_io
 from .utils import io
 from .utils.cli import print_main, run as run_cli_main
-from .utils.image import read_image
+from .utils.image import read_size
 from .utils.parsers import parse_image_list
 from .utils.pixels import colmap_to_hloc
 
@@ -64,7 +64,7 @@ def _cameras(model: nvm_io.NVMModel, intrinsics: Path | None, image_dir: Path | 
         if not path.is_file():
             raise FileNotFoundError(f"{nvm}: image {c.name} is missing in {image_dir} (its size "
                                     "sets the principal point)")
-        h, w = read_image(path, grayscale=True).shape[:2]
+        w, h = read_size(path)
         cam, err = nvm_io.colmap_camera(c.focal, c.radial, w, h)
         worst = max(worst, err)
         cams.append(cam)

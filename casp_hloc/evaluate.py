@@ -9,8 +9,9 @@ visuallocalization.net. A ground-truth query missing from the results counts as 
 (infinite error), so recall is over ALL ground-truth queries.
 
 Threshold presets (metres, degrees): ``aachen`` (0.25, 2) / (0.5, 5) / (5, 10);
-``inloc`` (0.25, 10) / (0.5, 10) / (1.0, 10). Also: similarity alignment (Umeyama) of
-camera centres for SfM accuracy against ground truth.
+``inloc`` (0.25, 10) / (0.5, 10) / (1.0, 10); ``cambridge`` and ``7scenes`` (hloc's evaluation of
+both): (0.01, 1) / (0.02, 2) / (0.03, 3) / (0.05, 5) / (0.25, 2) / (0.5, 5) / (5, 10). Also:
+similarity alignment (Umeyama) of camera centres for SfM accuracy against ground truth.
 """
 from __future__ import annotations
 
@@ -27,10 +28,17 @@ from .utils.cli import parse_args, run as run_cli_main
 
 logger = logging.getLogger("casp_hloc")
 
+# hloc's Cambridge / 7-Scenes evaluation (Cambridge/utils.py): the same seven for both
+_SCENE_THRESHOLDS = ((0.01, 1.0), (0.02, 2.0), (0.03, 3.0), (0.05, 5.0), (0.25, 2.0), (0.5, 5.0),
+                     (5.0, 10.0))
 THRESHOLDS = {
     "aachen": ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0)),
     "inloc": ((0.25, 10.0), (0.5, 10.0), (1.0, 10.0)),
+    "cambridge": _SCENE_THRESHOLDS,
+    "7scenes": _SCENE_THRESHOLDS,
 }
+# the error of a query without a result where medians count it (hloc's Cambridge evaluation)
+MISSING_ERROR = (180.0, float("inf"))
 
 
 def rotation_error(R_est: np.ndarray, R_gt: np.ndarray) -> float:
@@ -80,15 +88,20 @@ def recall(errors: Mapping[str, tuple[float, float]], thresholds, num_queries: i
 
 
 def evaluate(results: Path | Mapping[str, Pose], ground_truth: Path | Mapping[str, Pose],
-             thresholds="aachen", only_gt_names: bool = True) -> dict:
+             thresholds="aachen", only_gt_names: bool = True, exact_names: bool = False,
+             missing_in_medians: bool = False) -> dict:
     """Compare two pose sets -> {"errors": {name: (rot deg, trans m)}, "recall": [...],
     "thresholds", "num_queries", "num_localized", "missing": [...], "median_rotation_deg",
-    "median_translation_m"}. Names are matched exactly, then by basename."""
+    "median_translation_m"}. Names are matched exactly, then by basename (``exact_names``: only
+    exactly, for names such as Cambridge's ``seq2/frame00001.png`` whose basenames repeat).
+    The medians are over the localized queries, or with ``missing_in_medians`` over every
+    ground-truth query, a missing one counting as :data:`MISSING_ERROR` (180 deg, inf m), as
+    hloc's Cambridge / 7-Scenes evaluation does (``errors`` holds the localized ones only)."""
     res = read_poses(results) if isinstance(results, (str, Path)) else dict(results)
     gt = read_poses(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
     if not gt:
         raise ValueError("The ground truth holds no poses")
-    by_base = {Path(k).name: k for k in res}
+    by_base = {} if exact_names else {Path(k).name: k for k in res}
     errors, missing = {}, []
     for name, (q_gt, t_gt) in gt.items():
         key = name if name in res else by_base.get(Path(name).name)
@@ -101,7 +114,8 @@ def evaluate(results: Path | Mapping[str, Pose], ground_truth: Path | Mapping[st
     if extra:
         logger.warning("%d result(s) have no ground truth, e.g. %s", len(extra), extra[:3])
     thr = parse_thresholds(thresholds)
-    e = np.array(list(errors.values())).reshape(-1, 2)
+    e = np.array(list(errors.values()) + ([MISSING_ERROR] * len(missing) if missing_in_medians
+                                          else []), np.float64).reshape(-1, 2)
     return {
         "thresholds": [list(t) for t in thr],
         "recall": recall(errors, thr, num_queries=len(gt)),

@@ -6,12 +6,15 @@
 For every image with 3D points, the ``num_matched`` images sharing the most 3D points with
 it (ties broken by name) are written as ``image other`` lines; both orientations of a pair
 may appear (consumers deduplicate). Images without covisible images are skipped (counted).
+``exclude`` (names) leaves images out as if they were removed from the model, their
+observations with them (hloc's 7-Scenes reference: the full model without its test images).
 """
 from __future__ import annotations
 
 import argparse
 import logging
 from pathlib import Path
+from typing import Iterable
 
 from tqdm import tqdm
 
@@ -22,16 +25,25 @@ from .utils.parsers import write_pairs
 logger = logging.getLogger("casp_hloc")
 
 
-def main(model: Path, output: Path, num_matched: int) -> Path:
-    """Write the top-``num_matched`` covisible images of every image of ``model``."""
+def main(model: Path, output: Path, num_matched: int, exclude: Iterable[str] | None = None
+         ) -> Path:
+    """Write the top-``num_matched`` covisible images of every image of ``model`` (but those
+    named in ``exclude``, which are never paired either)."""
     if num_matched < 1:
         raise ValueError(f"num_matched must be >= 1, got {num_matched}")
     logger.info("Reading the COLMAP model %s...", model)
     rec = colmap.read_model(model)
-    covis = colmap.covisibility(rec)
+    excluded = set(exclude or ())
+    kept = [i for i in rec.images if rec.images[i].name not in excluded]
+    if excluded:
+        logger.info("Covisibility of %d of the %d images (%d excluded).", len(kept),
+                    len(rec.images), len(rec.images) - len(kept))
+    covis = colmap.covisibility(rec, kept)
     pairs, lonely = [], 0
-    for iid in tqdm(sorted(rec.images, key=lambda i: rec.images[i].name), desc="Covisibility"):
-        counts = covis.get(iid, {})
+    for iid in tqdm(sorted(kept, key=lambda i: rec.images[i].name), desc="Covisibility",
+                    unit="image"):
+        counts = {j: n for j, n in covis.get(iid, {}).items()
+                  if rec.images[j].name not in excluded}
         if not counts:
             lonely += 1
             continue

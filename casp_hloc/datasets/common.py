@@ -6,7 +6,12 @@
   :func:`casp_hloc.utils.io.replace`);
 * photometric changes for query images (:func:`photometric`);
 * a writer for COLMAP's legacy binary model format (``cameras.bin``, ``images.bin``,
-  ``points3D.bin``, as the Aachen v1.1 reference model is distributed), pure numpy/struct.
+  ``points3D.bin``, as the Aachen v1.1 reference model is distributed), pure numpy/struct, and
+  one for the text format (:func:`write_colmap_text`, as hloc's Cambridge models are);
+* synthetic cameras on arcs, models from exact tracks and retrieval-style pairs
+  (:func:`arc_views`, :func:`track_model`, :func:`retrieval_pairs`);
+* readers the layouts share: image lists (:func:`read_name_list`) and cameras rescaled to
+  their images' size (:func:`scale_camera`, :func:`cameras_at_image_size`).
 
 Pixel convention: every 2D coordinate passed in here is in the hloc convention (pixel centres
 at integers); the model writer converts to COLMAP's (+0.5) with :mod:`casp_hloc.utils.pixels`.
@@ -174,6 +179,50 @@ def write_colmap_binary(output_dir: Path, cameras: Mapping[int, Mapping],
     return output_dir
 
 
+def write_colmap_text(output_dir: Path, cameras: Mapping[int, Mapping],
+                      images: Sequence[Mapping], points3D: Sequence[Mapping]) -> Path:
+    """The same model as :func:`write_colmap_binary` (same arguments) in COLMAP's legacy text
+    format (``cameras.txt``, ``images.txt``, ``points3D.txt``; values written in full), the way
+    hloc's Cambridge Landmarks reference models are distributed."""
+    output_dir = Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    num = repr
+    lines = ["# Camera list with one line of data per camera:",
+             "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]", f"# Number of cameras: {len(cameras)}"]
+    for cid in sorted(cameras):
+        cam = cameras[cid]
+        params = np.asarray(cam["params"], np.float64).ravel()
+        if len(params) != CAMERA_MODEL_IDS[cam["model"]][1]:
+            raise ValueError(f"Camera {cid}: {cam['model']} needs "
+                             f"{CAMERA_MODEL_IDS[cam['model']][1]} params, got {len(params)}")
+        lines.append(" ".join([str(int(cid)), cam["model"], str(int(cam["width"])),
+                               str(int(cam["height"]))] + [num(float(v)) for v in params]))
+    write_lines(output_dir / "cameras.txt", lines)
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+             "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(images)}"]
+    for im in sorted(images, key=lambda r: r["image_id"]):
+        pose = np.concatenate([rotmat_to_qvec(im["R"]), np.asarray(im["t"], np.float64).reshape(3)])
+        lines.append(" ".join([str(int(im["image_id"]))] + [num(float(v)) for v in pose]
+                              + [str(int(im["camera_id"])), im["name"]]))
+        xys = hloc_to_colmap(np.asarray(im["xys"], np.float64).reshape(-1, 2))
+        ids = np.asarray(im["point3D_ids"], np.int64).reshape(-1)
+        lines.append(" ".join(f"{num(float(x))} {num(float(y))} {int(i)}"
+                              for (x, y), i in zip(xys, ids)))
+    write_lines(output_dir / "images.txt", lines)
+    lines = ["# 3D point list with one line of data per point:",
+             "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+             f"# Number of points: {len(points3D)}"]
+    for p in points3D:
+        track = np.asarray(p["track"], np.int64).reshape(-1, 2)
+        lines.append(" ".join([str(int(p["point3D_id"]))]
+                              + [num(float(v)) for v in np.asarray(p["xyz"], np.float64)]
+                              + [str(int(v)) for v in np.asarray(p["rgb"], np.uint8)]
+                              + [num(float(p["error"]))] + [str(int(v)) for v in track.ravel()]))
+    write_lines(output_dir / "points3D.txt", lines)
+    return output_dir
+
+
 def colmap_binary_counts(model_dir: Path) -> dict[str, int]:
     """Number of records announced in the headers of a binary model's three files
     (cheap sanity check; raises ValueError naming a truncated file)."""
@@ -186,6 +235,90 @@ def colmap_binary_counts(model_dir: Path) -> dict[str, int]:
             raise ValueError(f"{path} is truncated (no record count)")
         counts[name] = struct.unpack("<Q", head)[0]
     return counts
+
+
+# ----------------------------------------------------------------------------- readers
+def read_name_list(path: Path, what: str = "image list", numbered: bool = False) -> list:
+    """The image names of a list with one name per line (hloc's ``list_query.txt``,
+    ``list_test.txt``; blank and ``#`` lines skipped), normalised like every image name
+    (:func:`casp_hloc.utils.parsers.image_name`); ``numbered``: ``(line number, name)`` pairs.
+    Raises naming the file and the line of a line with several fields or a repeated name, and
+    for an empty list."""
+    from ..utils.parsers import image_name
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Missing {what} {path}")
+    names: dict[str, int] = {}
+    for lineno, line in enumerate(path.read_text(encoding="utf-8-sig").splitlines(), 1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        if len(text.split()) != 1:
+            raise ValueError(f"{path}:{lineno}: expected one image name per line, got {text!r}")
+        name = image_name(text, path, lineno)
+        if name in names:
+            raise ValueError(f"{path}:{lineno}: image {name} is listed twice (also on line "
+                             f"{names[name]})")
+        names[name] = lineno
+    if not names:
+        raise ValueError(f"The {what} {path} names no image")
+    return [(n, name) for name, n in names.items()] if numbered else list(names)
+
+
+# focal (f), x (cx) and y (cy) parameters of the COLMAP camera models that scale with the
+# image size; the others (distortion, on normalised coordinates) do not
+_SCALED = {"SIMPLE_PINHOLE": "fxy", "PINHOLE": "fyxy", "SIMPLE_RADIAL": "fxy", "RADIAL": "fxy",
+           "OPENCV": "fyxy", "FULL_OPENCV": "fyxy", "OPENCV_FISHEYE": "fyxy",
+           "SIMPLE_RADIAL_FISHEYE": "fxy", "RADIAL_FISHEYE": "fxy"}
+
+
+def scale_camera(camera: Mapping, width: int, height: int, what: str = "camera") -> dict:
+    """``camera`` (a COLMAP camera dict) of an image resized to ``width`` x ``height``: focal
+    lengths and principal point scale with the size (about the pixel corner: COLMAP's
+    convention), distortion is unchanged. A non-uniform resize (the two scale factors differ
+    beyond float rounding) is refused, naming ``what`` (hloc's Cambridge reference models are
+    given at 1024 px; their images are larger)."""
+    model = str(camera["model"])
+    if model not in _SCALED:
+        raise ValueError(f"{what}: cannot rescale a {model} camera (known: {sorted(_SCALED)})")
+    w0, h0 = int(camera["width"]), int(camera["height"])
+    sx, sy = int(width) / w0, int(height) / h0
+    if abs(sx - sy) > 1e-9 * max(sx, sy):
+        raise ValueError(f"{what}: the camera is {w0}x{h0} but the image {width}x{height}: the "
+                         f"scale factors {sx:.6g} (x) and {sy:.6g} (y) differ (only a uniform "
+                         "resize of the images can be undone)")
+    params = np.asarray(camera["params"], np.float64).copy()
+    factors = {"f": sx, "x": sx, "y": sy}
+    for k, kind in enumerate(_SCALED[model]):
+        params[k] *= factors[kind]
+    return {"model": model, "width": int(width), "height": int(height), "params": params}
+
+
+def cameras_at_image_size(model, image_root: Path, names: Sequence[str]) -> dict[int, dict]:
+    """``{camera_id: camera}`` of the cameras of the images ``names`` of ``model`` (a
+    :class:`casp_hloc.colmap.SfMModel`), each rescaled to the size of its image file below
+    ``image_root`` (:func:`scale_camera`; unchanged where the sizes agree, e.g. 7-Scenes).
+    Images sharing a camera must share a size; errors name the image."""
+    from ..utils.image import read_size
+
+    by_name = model.name_to_id()
+    out: dict[int, dict] = {}
+    size_of: dict[int, tuple[str, tuple[int, int]]] = {}
+    for name in names:
+        im = model.images[by_name[name]]
+        size = read_size(Path(image_root) / name)
+        cid = im.camera_id
+        if cid in size_of:
+            if size_of[cid][1] != size:
+                raise ValueError(f"Images {size_of[cid][0]} ({size_of[cid][1][0]}x"
+                                 f"{size_of[cid][1][1]}) and {name} ({size[0]}x{size[1]}) share "
+                                 f"camera {cid} of {model.path} but differ in size")
+            continue
+        size_of[cid] = (name, size)
+        out[cid] = scale_camera(model.cameras[cid], *size,
+                                what=f"camera {cid} of image {name} in {model.path}")
+    return out
 
 
 def write_lines(path: Path, lines: Sequence[str]) -> Path:
@@ -215,6 +348,73 @@ def overlap_scores(scene, query_view, query_depth: np.ndarray, views: Sequence,
         return np.zeros(len(views))
     X = backproject(xy, z[keep], query_view.K, query_view.R, query_view.t)
     return np.array([scene.visible(X, v).mean() for v in views])
+
+
+def arc_views(rng: np.random.Generator, names: Sequence[str], angles_deg: Sequence[float],
+              radius: tuple[float, float], height: tuple[float, float], size: tuple[int, int],
+              fov: tuple[float, float], jitter: float = 0.15) -> list:
+    """Views (:class:`casp_hloc.synthetic.View`) named ``names`` around the synthetic scene: at
+    ``angles_deg`` on an arc about the -y axis, a random radius / height / horizontal field of
+    view in the given ranges, looking at a random point near the scene centre (seeded by
+    ``rng``)."""
+    from ..synthetic import View, intrinsics, look_at
+
+    views = []
+    for name, angle in zip(names, angles_deg):
+        a = np.deg2rad(angle)
+        r = radius[0] + (radius[1] - radius[0]) * rng.random()
+        h = height[0] + (height[1] - height[0]) * rng.random()
+        c = np.array([r * np.sin(a), -r * np.cos(a), h]) + rng.normal(0, jitter, 3) * [1, 1, 0.3]
+        target = np.array([0.0, 0.0, 0.8]) + rng.normal(0, 0.6, 3) * [1, 1, 0.3]
+        R, t = look_at(c, target)
+        f_deg = fov[0] + (fov[1] - fov[0]) * rng.random()
+        views.append(View(name, intrinsics(size[0], size[1], f_deg), size[0], size[1], R, t))
+    return views
+
+
+def track_model(views: Sequence, tracks, images: Sequence[np.ndarray],
+                camera_ids: Sequence[int], scale: float = 1.0) -> tuple[list, list]:
+    """The image and point rows of :func:`write_colmap_binary` / :func:`write_colmap_text` for
+    ``views`` (image ids 1, 2, ... in that order) observing ``tracks``
+    (:meth:`casp_hloc.synthetic.Scene.make_tracks` of these views, row ``k`` of its points =
+    3D point id ``k + 1``); colours from the rendered ``images``. ``scale``: the model's
+    cameras are that many times the image size (its 2D points are scaled alike)."""
+    from ..synthetic import project
+    from ..utils.pixels import resized_to_original
+
+    rows, obs = [], {}
+    for i, (v, kp, ids) in enumerate(zip(views, tracks.keypoints, tracks.point_ids)):
+        xys = resized_to_original(np.asarray(kp, np.float64), scale)
+        rows.append({"image_id": i + 1, "name": v.name, "camera_id": int(camera_ids[i]),
+                     "R": v.R, "t": v.t, "xys": xys, "point3D_ids": ids + 1})
+        for k, pid in enumerate(ids):
+            obs.setdefault(int(pid), []).append((i, k))
+    points = []
+    for pid in sorted(obs):
+        errs, rgb = [], []
+        for i, k in obs[pid]:
+            xy = tracks.keypoints[i][k]
+            exact, _ = project(tracks.points3D[pid:pid + 1], views[i].K, views[i].R, views[i].t)
+            errs.append(float(np.linalg.norm(exact[0] - xy)) * scale)
+            x, y = np.clip(np.round(xy).astype(int), 0, [views[i].width - 1, views[i].height - 1])
+            rgb.append(images[i][y, x])
+        points.append({"point3D_id": pid + 1, "xyz": tracks.points3D[pid],
+                       "rgb": np.mean(rgb, 0).astype(np.uint8), "error": float(np.mean(errs)),
+                       "track": [(i + 1, k) for i, k in obs[pid]]})
+    return rows, points
+
+
+def retrieval_pairs(scene, queries: Sequence, depths: Sequence[np.ndarray], db: Sequence,
+                    num: int) -> list[tuple[str, str]]:
+    """Retrieval-style ``(query, db)`` pairs: for each query its ``num - 1`` database views of
+    largest ground-truth overlap (:func:`overlap_scores`, best first), then the least
+    overlapping one as a distractor."""
+    pairs = []
+    for v, depth in zip(queries, depths):
+        order = [int(j) for j in np.argsort(-overlap_scores(scene, v, depth, db), kind="stable")]
+        picks = order[:num - 1] + ([order[-1]] if order[-1] not in order[:num - 1] else [])
+        pairs += [(v.name, db[j].name) for j in picks]
+    return pairs
 
 
 def build_variant(generator: str, version: int, variants: Mapping, variant: str, target: Path,

@@ -85,7 +85,8 @@ def resolve_dataset(dataset: Path | None, generate: Callable[[], Path], generato
         raise FileNotFoundError(f"The {what} dataset folder does not exist: {dataset}")
     manifest = read_manifest(dataset)
     if manifest is not None and manifest.get("generator") != generator_id:
-        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not an {what} one")
+        raise ValueError(f"{dataset} is a {manifest.get('generator')} dataset, not the {what} "
+                         "dataset expected")
     return dataset, manifest
 
 

@@ -66,6 +66,29 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     return image
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def read_size(path: str | Path) -> tuple[int, int]:
+    """``(width, height)`` of an image as :func:`read_image` decodes it: a PNG's from its
+    header (no decoding: cheap for the thousands of frames of a video dataset), any other
+    format by decoding it. Raises naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"Image does not exist: {path}")
+    with open(path, "rb") as fh:
+        head = fh.read(24)
+    if head[:8] == _PNG_SIGNATURE:
+        if len(head) < 24 or head[12:16] != b"IHDR":
+            raise ValueError(f"Cannot read image (truncated or malformed PNG header): {path}")
+        width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if width <= 0 or height <= 0:
+            raise ValueError(f"Cannot read image (PNG header gives size {width}x{height}): {path}")
+        return width, height
+    height, width = read_image(path, grayscale=True).shape[:2]
+    return width, height
+
+
 _JPEG_SOI = b"\xff\xd8\xff"
 _LIBJPEG_DAMAGE = ("Corrupt JPEG data", "Premature end of JPEG file", "Invalid JPEG file",
                    "Bogus", "Huffman", "Not a JPEG file")
