@@ -1,4 +1,5 @@
-"""Ground truth for CasP training from a sample's warp (homography or depth).
+"""Ground truth for CasP training from a sample's warp (homography or depth), or from its sparse
+correspondences (``kind`` ``"sparse"``: real multi-view pairs, :mod:`casp_hloc.train.multiview`).
 
 Grid conventions (network-input pixels, pixel centres at integers, as in the model): 1/8 token
 ``i = r * w8 + c`` is centred on pixel ``(8c, 8r)``; 1/16 token ``k = R * w16 + C`` contains the 1/8
@@ -80,6 +81,54 @@ def fine_targets(sample: dict, i: np.ndarray, j: np.ndarray, w8: int) -> tuple[n
     return q.astype(np.float32), target.astype(np.int64)
 
 
+def _nearest_per_token(tokens: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Positions (sorted) of the entry with the smallest ``dist`` of each distinct token."""
+    order = np.lexsort((dist, tokens))
+    first = np.ones(len(order), bool)
+    first[1:] = tokens[order][1:] != tokens[order][:-1]
+    return np.sort(order[first])
+
+
+def sparse_coarse_matches(sample: dict, h8: int, w8: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """1/8 ground truth of a sparse sample: token i holding a correspondence's image-0 point ->
+    token j holding its image-1 point, one-to-one (where several points share a token, the one
+    nearest the token centre in image 0, then in image 1, is kept). Returns ``(i, j, k)``: the
+    tokens and the correspondence each match was taken from."""
+    p0, p1 = np.asarray(sample["pts0"], np.float64), np.asarray(sample["pts1"], np.float64)
+    t0, t1 = np.round(p0 / 8).astype(np.int64), np.round(p1 / 8).astype(np.int64)
+    ok = ((t0 >= 0) & (t0 < [w8, h8])).all(1) & ((t1 >= 0) & (t1 < [w8, h8])).all(1)
+    k = np.flatnonzero(ok)
+    i, j = t0[k, 1] * w8 + t0[k, 0], t1[k, 1] * w8 + t1[k, 0]
+    keep = _nearest_per_token(i, np.linalg.norm(p0[k] - 8.0 * t0[k], axis=1))
+    k, i, j = k[keep], i[keep], j[keep]
+    keep = _nearest_per_token(j, np.linalg.norm(p1[k] - 8.0 * t1[k], axis=1))
+    return i[keep].astype(np.int64), j[keep].astype(np.int64), k[keep].astype(np.int64)
+
+
+def sparse_fine_targets(sample: dict, i: np.ndarray, j: np.ndarray, k: np.ndarray, w8: int
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Fine ground truth of sparse matches: only the image-0 grid position nearest the
+    correspondence's point gets a target, its image-1 point moved by the same sub-pixel offset
+    (a local translation over at most half a pixel); the other 63 positions are -1."""
+    m = len(i)
+    q = np.zeros((m, 64, 2), np.float32)
+    target = np.full((m, 64), -1, np.int64)
+    if m == 0:
+        return q, target
+    p0 = np.asarray(sample["pts0"], np.float64)[k]
+    p1 = np.asarray(sample["pts1"], np.float64)[k]
+    c0 = np.stack([(i % w8) * 8.0, (i // w8) * 8.0], 1)
+    c1 = np.stack([(j % w8) * 8.0, (j // w8) * 8.0], 1)
+    a = np.argmin(np.linalg.norm(c0[:, None] + FINE_GRID[None] - p0[:, None], axis=2), axis=1)
+    warp = p1 + (c0 + FINE_GRID[a] - p0)
+    g = np.floor(warp - c1 + 4.0).astype(np.int64)
+    ok = (g >= 0).all(1) & (g < 8).all(1)
+    rows = np.arange(m)
+    q[rows, a] = warp
+    target[rows[ok], a[ok]] = g[ok, 1] * 8 + g[ok, 0]
+    return q, target
+
+
 def build(samples: list[dict], size: tuple[int, int], max_fine: int | None = 256,
           rng: np.random.Generator | None = None) -> dict:
     """Batch supervision for ``samples`` of network size ``size = (W, H)``.
@@ -95,7 +144,11 @@ def build(samples: list[dict], size: tuple[int, int], max_fine: int | None = 256
     rng = rng or np.random.default_rng(0)
     pri01, pri10, g8, g16, sel, warps, targets = [], [], [], [], [], [], []
     for b, s in enumerate(samples):
-        i, j = coarse_matches(s, h8, w8)
+        sparse = s["kind"] == "sparse"
+        if sparse:
+            i, j, k = sparse_coarse_matches(s, h8, w8)
+        else:
+            i, j = coarse_matches(s, h8, w8)
         i16, j16 = to_16(i, w8), to_16(j, w8)
         pri01.append(_prior(i16, j16, n16))
         pri10.append(_prior(j16, i16, n16))
@@ -107,7 +160,10 @@ def build(samples: list[dict], size: tuple[int, int], max_fine: int | None = 256
         if max_fine is not None and len(i) > max_fine:
             pick = np.sort(rng.choice(len(i), max_fine, replace=False))
         sel.append(np.stack([bb[pick], i[pick], j[pick]]))
-        q, t = fine_targets(s, i[pick], j[pick], w8)
+        if sparse:
+            q, t = sparse_fine_targets(s, i[pick], j[pick], k[pick], w8)
+        else:
+            q, t = fine_targets(s, i[pick], j[pick], w8)
         warps.append(q)
         targets.append(t)
     return {

@@ -25,6 +25,7 @@ from ..utils import io, records
 from . import supervision
 from .data import HomographyPairs, MegaDepthPairs, MixedPairs, SyntheticScenePairs, collate, homography_defaults
 from .losses import casp_loss, loss_defaults
+from .multiview import TrackPairs, multiview_defaults
 from .teachers import distill_defaults
 from .weights_io import crop_size, export, load_init_weights, save_atomic, weights_file, weights_metadata
 
@@ -33,13 +34,16 @@ logger = logging.getLogger("casp_hloc")
 default_conf = {
     "model": "casp_lite",
     "model_overrides": {},  # passed to casp_config(...) overrides (tests: tiny models)
-    "dataset": "homography",  # "homography" | "megadepth" | "synthetic"
+    "dataset": "homography",  # "homography" | "megadepth" | "synthetic" | "multiview"
     "homography": dict(homography_defaults),
     "megadepth": {"size": (320, 256), "min_overlap": 0.1, "max_overlap": 0.7, "max_pairs_per_scene": None},
     "synthetic": {"size": (256, 192), "num_scenes": 8, "views_per_scene": 16,
                   "photo_textures": False},  # textures cut from the data_dir photos (else procedural)
     "mix_synthetic": 0.0,  # homography dataset: fraction of pairs replaced by 3D scene pairs
                            # (rendered at the homography size, real parallax and occlusion)
+    "multiview": dict(multiview_defaults),  # real photo pairs with sparse ground truth: the
+                                            # tracks of COLMAP models (casp_hloc.train.multiview)
+    "mix_multiview": 0.0,  # homography dataset: fraction of pairs replaced by multiview pairs
     "pairs_per_photo": 1000,  # virtual dataset length = photos * this (homography)
     "batch_size": 1,
     "lr": 3e-4,  # for batch 1 (larger rates diverge early at this batch size)
@@ -146,7 +150,10 @@ def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None
         files = HomographyPairs(data_dir, conf["homography"]).files
         base = HomographyPairs(data_dir, conf["homography"], length=len(files) * conf["pairs_per_photo"])
         if conf["mix_synthetic"] > 0:
-            return MixedPairs(base, scenes(base.size), conf["mix_synthetic"], conf["seed"])
+            base = MixedPairs(base, scenes(base.size), conf["mix_synthetic"], conf["seed"])
+        if conf["mix_multiview"] > 0:
+            real = TrackPairs(conf["multiview"], base.size, length=len(base))
+            base = MixedPairs(base, real, conf["mix_multiview"], conf["seed"] + 1)
         return base
     if conf["dataset"] == "megadepth":
         if scene_info_dir is None:
@@ -157,7 +164,11 @@ def build_dataset(conf: dict, data_dir: Path, scene_info_dir: Path | None = None
                               seed=conf["seed"])
     if conf["dataset"] == "synthetic":
         return scenes(syn["size"])
-    raise ValueError(f"Unknown dataset '{conf['dataset']}' (homography | megadepth | synthetic)")
+    if conf["dataset"] == "multiview":
+        return TrackPairs(conf["multiview"], conf["homography"]["size"],
+                          repeats=conf["pairs_per_photo"])
+    raise ValueError(f"Unknown dataset '{conf['dataset']}' (homography | megadepth | synthetic | "
+                     "multiview)")
 
 
 def build_distillation(conf: dict, model: torch.nn.Module, dev: torch.device):

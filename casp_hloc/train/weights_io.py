@@ -20,7 +20,7 @@ logger = logging.getLogger("casp_hloc")
 
 def crop_size(conf: dict) -> tuple[int, int]:
     """(W, H) of the training pairs the conf's dataset produces."""
-    if conf["dataset"] == "homography":
+    if conf["dataset"] in ("homography", "multiview"):  # multiview pairs take the homography size
         return tuple(conf["homography"]["size"])
     return tuple(conf[conf["dataset"]]["size"])
 
