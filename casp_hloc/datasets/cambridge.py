@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import read_name_list
+from .common import check_scenes, posed_test_names, require_images
 
 logger = logging.getLogger("casp_hloc")
 
@@ -169,24 +169,14 @@ def check_scene(dataset: Path, scene: str) -> dict:
     if problems:
         raise FileNotFoundError(f"Cambridge scene {scene} is incomplete:\n  "
                                 + "\n  ".join(problems))
-    test_names = read_name_list(p["test_list"], "test image list")
-    gt = colmap.read_model(p["gt_model"], with_points2D=False)
-    gt_names = {im.name for im in gt.images.values() if im.registered}
-    for lineno, name in read_name_list(p["test_list"], numbered=True):
-        if name not in gt_names:
-            raise ValueError(f"{p['test_list']}:{lineno}: test image {name} has no pose in the "
-                             f"ground-truth model {p['gt_model']}")
+    test_names, _ = posed_test_names(p["test_list"], p["gt_model"], "ground-truth model")
     ref = colmap.read_model(p["reference"], with_points2D=False)
     tests = set(test_names)
     db_names = sorted(im.name for im in ref.images.values() if im.registered
                       and im.name not in tests)
     if not db_names:
         raise ValueError(f"The reference model {p['reference']} holds no training image")
-    missing = [n for n in test_names + db_names if not (p["images"] / n).is_file()]
-    if missing:
-        raise FileNotFoundError(f"{len(missing)} image(s) of the models are missing in "
-                                f"{p['images']}, e.g. " + ", ".join(str(p["images"] / n)
-                                                                for n in missing[:5]))
+    require_images(p["images"], test_names + db_names, "the models")
     posenet = {k: len(read_posenet_list(p[f"posenet_{k}"])) if p[f"posenet_{k}"].is_file()
                else None for k in POSENET_LISTS}
     return {"scene": scene, "images": p["images"], "gt_model": p["gt_model"],
@@ -198,24 +188,5 @@ def check_scene(dataset: Path, scene: str) -> dict:
 def check_layout(dataset: Path, scenes: list[str] | None = None) -> dict[str, dict]:
     """:func:`check_scene` of every scene (None: the :func:`available_scenes`) -> ``{scene:
     info}``; the missing files of all scenes are reported together."""
-    dataset = Path(dataset)
-    if not dataset.is_dir():
-        raise FileNotFoundError(f"Cambridge dataset folder does not exist: {dataset}")
-    if scenes is None:
-        scenes = available_scenes(dataset)
-        if not scenes:
-            raise FileNotFoundError(f"Cambridge dataset {dataset} holds none of the scenes "
-                                    f"{', '.join(SCENES)} (folders <dataset>/<Scene>/ and "
-                                    f"<dataset>/{MODELS_DIR}/<Scene>/)")
-    unknown = [s for s in scenes if s not in SCENES]
-    if unknown:
-        raise ValueError(f"Unknown Cambridge scene(s) {unknown}; choose from {list(SCENES)}")
-    out, problems = {}, []
-    for scene in scenes:
-        try:
-            out[scene] = check_scene(dataset, scene)
-        except FileNotFoundError as err:
-            problems.append(str(err))
-    if problems:
-        raise FileNotFoundError("\n".join(problems))
-    return out
+    return check_scenes(dataset, scenes, SCENES, available_scenes, check_scene, "Cambridge",
+                        f"folders <dataset>/<Scene>/ and <dataset>/{MODELS_DIR}/<Scene>/")

@@ -446,3 +446,58 @@ def generator_parser(prog: str, description: str, variants: Sequence[str]):
                         help="size of the dataset, default: %(default)s")
     parser.add_argument("--overwrite", action="store_true", help="regenerate even if cached")
     return parser
+
+
+# ----------------------------------------------------------------------------- scene datasets
+def require_images(image_dir: Path, names: Sequence[str], what: str) -> None:
+    """Raise FileNotFoundError naming up to five of ``names`` missing in ``image_dir``."""
+    missing = [n for n in names if not (Path(image_dir) / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} image(s) of {what} are missing in {image_dir}, "
+                                "e.g. " + ", ".join(str(Path(image_dir) / n) for n in missing[:5]))
+
+
+def check_scenes(dataset: Path, scenes: Sequence[str] | None, known: Sequence[str],
+                 available: Callable[[Path], list[str]], check_scene: Callable[[Path, str], dict],
+                 what: str, layout: str) -> dict[str, dict]:
+    """``{scene: check_scene(dataset, scene)}`` of a per-scene dataset (Cambridge, 7-Scenes):
+    ``scenes`` (None: ``available(dataset)``, which must name one) must be ``known``; the
+    missing files of all scenes are reported together. ``layout`` describes the scene folders
+    in the error of a dataset holding none."""
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise FileNotFoundError(f"{what} dataset folder does not exist: {dataset}")
+    if scenes is None:
+        scenes = available(dataset)
+        if not scenes:
+            raise FileNotFoundError(f"{what} dataset {dataset} holds none of the scenes "
+                                    f"{', '.join(known)} ({layout})")
+    unknown = [s for s in scenes if s not in known]
+    if unknown:
+        raise ValueError(f"Unknown {what} scene(s) {unknown}; choose from {list(known)}")
+    out, problems = {}, []
+    for scene in scenes:
+        try:
+            out[scene] = check_scene(dataset, scene)
+        except FileNotFoundError as err:
+            problems.append(str(err))
+    if problems:
+        raise FileNotFoundError("\n".join(problems))
+    return out
+
+
+def posed_test_names(test_list: Path, model_dir: Path, what: str):
+    """The names of a test list (hloc's ``list_query.txt`` / ``list_test.txt``), each of which
+    must have a pose in the COLMAP model ``model_dir`` (else ValueError naming list and line),
+    and that model (:class:`casp_hloc.colmap.SfMModel`, without 2D points)."""
+    from .. import colmap
+
+    model = colmap.read_model(model_dir, with_points2D=False)
+    posed = {im.name for im in model.images.values() if im.registered}
+    numbered = read_name_list(test_list, "test image list", numbered=True)
+    for lineno, name in numbered:
+        if name not in posed:
+            raise ValueError(f"{test_list}:{lineno}: test image {name} has no pose in the "
+                             f"{what} {model_dir}")
+    return [name for _, name in numbered], model
+

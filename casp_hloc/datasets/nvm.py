@@ -199,22 +199,30 @@ def _camera(tokens: list[str], t: _Tokens) -> NVMCamera:
                      center, float(radial))
 
 
-def read_nvm(path: str | Path, skip_points: bool = False) -> NVMModel:
-    """Read the first model of an NVM file; every malformed line raises ValueError naming
-    ``path:line`` (a wrong header, counts, field counts, non-numbers, image indices out of
-    range, a truncated file)."""
+def _open(path: str | Path) -> _Tokens:
+    """The tokens of an NVM file after its header, which must be a plain ``NVM_V3``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"NVM file does not exist: {path}")
     t = _Tokens(path)
+    head = t.maybe_line() or [""]
+    if head[0] != HEADER:
+        t.close()
+        raise t.error(f"not an NVM file: the first line must start with {HEADER}, got "
+                      f"{' '.join(head)[:60]!r}")
+    if len(head) > 1:
+        t.close()
+        raise t.error(f"{' '.join(head)!r}: only plain {HEADER} files are supported (a "
+                      "calibration such as FixedK changes the measurement convention)")
+    return t
+
+
+def read_nvm(path: str | Path, skip_points: bool = False) -> NVMModel:
+    """Read the first model of an NVM file; every malformed line raises ValueError naming
+    ``path:line`` (a wrong header, counts, field counts, non-numbers, image indices out of
+    range, a truncated file)."""
+    t = _open(path)
     try:
-        head = t.line("the header")
-        if head[0] != HEADER:
-            raise t.error(f"not an NVM file: the first line must start with {HEADER}, got "
-                          f"{' '.join(head)[:60]!r}")
-        if len(head) > 1:
-            raise t.error(f"{' '.join(head)!r}: only plain {HEADER} files are supported (a "
-                          "calibration such as FixedK changes the measurement convention)")
         n_cam = t.count("cameras")
         cameras = [_camera(t.line(f"camera {i + 1} of {n_cam}"), t) for i in range(n_cam)]
         n_pts = t.count("points")
@@ -261,14 +269,8 @@ def read_nvm(path: str | Path, skip_points: bool = False) -> NVMModel:
 def read_counts(path: str | Path) -> tuple[int, int]:
     """``(cameras, points)`` of the first model of an NVM file, reading only up to the point
     count (a layout check before the full read)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"NVM file does not exist: {path}")
-    t = _Tokens(path)
+    t = _open(path)
     try:
-        head = t.line("the header")
-        if head[0] != HEADER:
-            raise t.error(f"not an NVM file: the first line must start with {HEADER}")
         n_cam = t.count("cameras")
         for i in range(n_cam):
             t.line(f"camera {i + 1} of {n_cam}")

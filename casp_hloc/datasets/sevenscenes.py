@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import read_name_list
+from .common import check_scenes, posed_test_names, require_images
 
 logger = logging.getLogger("casp_hloc")
 
@@ -162,8 +162,6 @@ def check_scene(dataset: Path, scene: str) -> dict:
     "num_points3D", "query_pairs" (the DenseVLAD pairs file, None if absent), "splits":
     {split: sequences or None}}``. Raises FileNotFoundError naming every missing file or folder
     (the sequences of the split files included), ValueError naming a malformed file and line."""
-    from .. import colmap
-
     p = scene_paths(dataset, scene)
     problems = []
     if not p["images"].is_dir():
@@ -188,22 +186,13 @@ def check_scene(dataset: Path, scene: str) -> dict:
     if problems:
         raise FileNotFoundError(f"7-Scenes scene {scene} is incomplete:\n  "
                                 + "\n  ".join(problems))
-    test_names = read_name_list(p["test_list"], "test image list")
-    model = colmap.read_model(p["model"], with_points2D=False)
+    test_names, model = posed_test_names(p["test_list"], p["model"], "SfM model")
     names = {im.name for im in model.images.values() if im.registered}
-    for lineno, name in read_name_list(p["test_list"], numbered=True):
-        if name not in names:
-            raise ValueError(f"{p['test_list']}:{lineno}: test image {name} has no pose in the "
-                             f"SfM model {p['model']}")
     tests = set(test_names)
     db_names = sorted(names - tests)
     if not db_names:
         raise ValueError(f"The SfM model {p['model']} holds no image besides the test images")
-    missing = [n for n in test_names + db_names if not (p["images"] / n).is_file()]
-    if missing:
-        raise FileNotFoundError(f"{len(missing)} image(s) of the SfM model are missing in "
-                                f"{p['images']}, e.g. " + ", ".join(str(p["images"] / n)
-                                                                for n in missing[:5]))
+    require_images(p["images"], test_names + db_names, "the SfM model")
     return {"scene": scene, "images": p["images"], "gt_model": p["model"],
             "reference": p["model"], "test_list": p["test_list"], "test_names": test_names,
             "db_names": db_names, "num_points3D": int(len(model.point3D_ids)),
@@ -214,24 +203,5 @@ def check_scene(dataset: Path, scene: str) -> dict:
 def check_layout(dataset: Path, scenes: list[str] | None = None) -> dict[str, dict]:
     """:func:`check_scene` of every scene (None: the :func:`available_scenes`) -> ``{scene:
     info}``; the missing files of all scenes are reported together."""
-    dataset = Path(dataset)
-    if not dataset.is_dir():
-        raise FileNotFoundError(f"7-Scenes dataset folder does not exist: {dataset}")
-    if scenes is None:
-        scenes = available_scenes(dataset)
-        if not scenes:
-            raise FileNotFoundError(f"7-Scenes dataset {dataset} holds none of the scenes "
-                                    f"{', '.join(SCENES)} (folders <dataset>/<scene>/ and "
-                                    f"<dataset>/{SFM_DIR}/<scene>/)")
-    unknown = [s for s in scenes if s not in SCENES]
-    if unknown:
-        raise ValueError(f"Unknown 7-Scenes scene(s) {unknown}; choose from {list(SCENES)}")
-    out, problems = {}, []
-    for scene in scenes:
-        try:
-            out[scene] = check_scene(dataset, scene)
-        except FileNotFoundError as err:
-            problems.append(str(err))
-    if problems:
-        raise FileNotFoundError("\n".join(problems))
-    return out
+    return check_scenes(dataset, scenes, SCENES, available_scenes, check_scene, "7-Scenes",
+                        f"folders <dataset>/<scene>/ and <dataset>/{SFM_DIR}/<scene>/")
