@@ -9,7 +9,8 @@ The estimate fits AUC@10 = a + b log10(steps) by least squares over the runs wit
 solves for SIFT's AUC@10; its uncertainty is the range of that solution over the slope's
 one-standard-error interval (none when the slope is not above zero by one standard error: the
 curve does not say what more compute buys). ``--seconds_per_step`` turns steps into core-hours;
-``--start_steps`` is added to every step count for the fit (the steps behind an initialisation).
+``--start_steps`` is added to every step count for the fit (the steps behind an initialisation);
+``--min_step`` leaves the runs before it out of the fit (e.g. the dip of a fine-tuning arm).
 """
 from __future__ import annotations
 
@@ -38,9 +39,11 @@ def read_runs(specs: list[str]) -> list[dict]:
     return sorted(rows, key=lambda r: r["step"])
 
 
-def estimate(rows: list[dict], target: float, start_steps: int) -> dict:
-    """Least-squares fit of AUC@10 on log10(steps) and the steps where it reaches ``target``."""
-    pts = [(math.log10(r["step"] + start_steps), r["auc10"]) for r in rows if r["step"] + start_steps > 0]
+def estimate(rows: list[dict], target: float, start_steps: int, min_step: int = 0) -> dict:
+    """Least-squares fit of AUC@10 on log10(steps) over the runs from ``min_step`` on, and the
+    steps where it reaches ``target``."""
+    pts = [(math.log10(r["step"] + start_steps), r["auc10"]) for r in rows
+           if r["step"] + start_steps > 0 and r["step"] >= min_step]
     if len(pts) < 3:
         return {"note": "fewer than 3 runs with steps > 0: no fit"}
     x, y = np.array(pts).T
@@ -116,6 +119,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None, help="SVG to write")
     p.add_argument("--seconds_per_step", type=float, default=None, help="for the compute estimate")
     p.add_argument("--start_steps", type=int, default=0, help="steps behind the initial weights")
+    p.add_argument("--min_step", type=int, default=0,
+                   help="fit only the runs from this step on (e.g. after an initial dip)")
     args = p.parse_args()
     rows = read_runs(args.runs)
     print("| step | label | cmp AUC@3/5/10 | precision / correct | ScanNet AUC@5/10/20 |")
@@ -125,8 +130,9 @@ def main() -> None:
         print(f"| {r['step']} | {r['label']} | {' / '.join(f'{v:.1f}' for v in r['auc'])} | "
               f"{r['precision']:.3f} / {r['correct']:.0f} | {sc} |")
     target = float(np.mean([r["sift_auc10"] for r in rows]))
-    est = estimate(rows, target, args.start_steps)
-    print(f"\nSIFT AUC@10 {target:.1f}; fit AUC@10 = a + b log10(steps + {args.start_steps}): "
+    est = estimate(rows, target, args.start_steps, args.min_step)
+    print(f"\nSIFT AUC@10 {target:.1f}; fit AUC@10 = a + b log10(steps + {args.start_steps}) over "
+          f"steps >= {args.min_step}: "
           + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in est.items()}))
     if "steps_to_target" in est and args.seconds_per_step:
         h = args.seconds_per_step / 3600

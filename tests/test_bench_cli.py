@@ -117,6 +117,8 @@ def test_learning_curve_fit_plot_and_estimate(tmp_path):
     assert abs(est["slope_per_decade"] - 10) < 1e-9 and abs(est["intercept"] - 5) < 1e-9
     assert abs(math.log10(est["steps_to_target"]) - 2.84) < 1e-9
     assert est["steps_low"] <= est["steps_to_target"] <= est["steps_high"]
+    dipped = plc.read_runs([run(10, 30.0)] + [run(s, 5 + 10 * math.log10(s)) for s in steps])
+    assert abs(plc.estimate(dipped, 33.4, 0, min_step=100)["slope_per_decade"] - 10) < 1e-9
     flat = plc.read_runs([run(s, 12.0 + (0.5 if i % 2 else -0.5)) for i, s in enumerate(steps)])
     assert "steps_to_target" not in plc.estimate(flat, 33.4, 0)
     svg = plc.svg(rows, tmp_path / "c.svg").read_text()
