@@ -7,8 +7,9 @@ training steps (SIFT of the same runs as a line), as an SVG, a table and a compu
 
 The estimate fits AUC@10 = a + b log10(steps) by least squares over the runs with steps > 0 and
 solves for SIFT's AUC@10; its uncertainty is the range of that solution over the slope's
-one-standard-error interval (none when the slope is not above zero by one standard error: the
-curve does not say what more compute buys). ``--seconds_per_step`` turns steps into core-hours;
+one-standard-error interval. When the slope is not above zero by one standard error the curve
+does not say what more compute buys; the optimistic end of the interval then gives a lower
+bound (``steps_at_least``). ``--seconds_per_step`` turns steps into core-hours;
 ``--start_steps`` is added to every step count for the fit (the steps behind an initialisation);
 ``--min_step`` leaves the runs before it out of the fit (e.g. the dip of a fine-tuning arm).
 """
@@ -56,15 +57,18 @@ def estimate(rows: list[dict], target: float, start_steps: int, min_step: int = 
     se_b = math.sqrt(cov[1, 1])
     out = {"intercept": float(a), "slope_per_decade": float(b), "slope_se": se_b,
            "residual_sd": math.sqrt(sigma2), "n": len(x)}
-    if b - se_b <= 0:
-        out["note"] = ("the slope is not above zero by one standard error: the curve does not "
-                       "predict when SIFT's AUC@10 is reached")
-        return out
     xm = float(np.mean(x))
     ym = a + b * xm
 
     def steps_at(slope):  # the line through the centroid with this slope
         return 10 ** (xm + (target - ym) / slope)
+
+    if b - se_b <= 0:
+        out["note"] = ("the slope is not above zero by one standard error: the curve does not "
+                       "predict when SIFT's AUC@10 is reached")
+        if b + se_b > 0:  # the optimistic end of the slope's interval bounds the steps below
+            out["steps_at_least"] = steps_at(b + se_b)
+        return out
 
     out.update({"steps_to_target": steps_at(b), "steps_low": steps_at(b + se_b),
                 "steps_high": steps_at(b - se_b)})
@@ -134,6 +138,9 @@ def main() -> None:
     print(f"\nSIFT AUC@10 {target:.1f}; fit AUC@10 = a + b log10(steps + {args.start_steps}) over "
           f"steps >= {args.min_step}: "
           + json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in est.items()}))
+    if "steps_at_least" in est and args.seconds_per_step:
+        print(f"compute to reach SIFT's AUC@10: at least {est['steps_at_least'] * args.seconds_per_step / 3600:.3g} "
+              f"core-hours (the slope's optimistic one-s.e. end) at {args.seconds_per_step:g} s per step")
     if "steps_to_target" in est and args.seconds_per_step:
         h = args.seconds_per_step / 3600
         print(f"compute to reach SIFT's AUC@10: {est['steps_to_target'] * h:.3g} core-hours "

@@ -120,7 +120,8 @@ def test_learning_curve_fit_plot_and_estimate(tmp_path):
     dipped = plc.read_runs([run(10, 30.0)] + [run(s, 5 + 10 * math.log10(s)) for s in steps])
     assert abs(plc.estimate(dipped, 33.4, 0, min_step=100)["slope_per_decade"] - 10) < 1e-9
     flat = plc.read_runs([run(s, 12.0 + (0.5 if i % 2 else -0.5)) for i, s in enumerate(steps)])
-    assert "steps_to_target" not in plc.estimate(flat, 33.4, 0)
+    est_flat = plc.estimate(flat, 33.4, 0)
+    assert "steps_to_target" not in est_flat and est_flat["steps_at_least"] > 3000
     svg = plc.svg(rows, tmp_path / "c.svg").read_text()
     assert svg.startswith("<svg") and svg.count("<circle") == 2 * len(steps) and "OpenCV SIFT" in svg
     out = _run([sys.executable, str(REPO / "benchmarks" / "plot_learning_curve.py"), "--runs",
