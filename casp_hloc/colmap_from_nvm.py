@@ -83,8 +83,8 @@ def _ids(model: nvm_io.NVMModel, database: Path | None) -> list[tuple[int, int]]
     return [ids[c.name] for c in model.cameras]
 
 
-def _images(model: nvm_io.NVMModel, cams: list[dict], ids: list[tuple[int, int]],
-            skip_points: bool) -> tuple[list[colmap.ImageData], int]:
+def _images(model: nvm_io.NVMModel, cams: list[dict], ids: list[tuple[int, int]]
+            ) -> tuple[list[colmap.ImageData], int]:
     """The images with their observed keypoints (hloc convention) and point indices; a
     feature that two points claim keeps the first (the count of dropped ones is returned)."""
     order = np.lexsort((model.obs_point, model.obs_feature, model.obs_image))
@@ -96,7 +96,7 @@ def _images(model: nvm_io.NVMModel, cams: list[dict], ids: list[tuple[int, int]]
     starts = np.searchsorted(model.obs_image[kept], np.arange(len(model.cameras) + 1))
     images = []
     for i, (c, cam) in enumerate(zip(model.cameras, cams)):
-        sel = kept[starts[i]:starts[i + 1]] if not skip_points else kept[:0]
+        sel = kept[starts[i]:starts[i + 1]]  # empty with skip_points (no observations read)
         centre = np.array([cam["width"], cam["height"]], np.float64) / 2.0  # COLMAP convention
         xys = colmap_to_hloc(model.obs_xy[sel] + centre)
         images.append(colmap.ImageData(ids[i][0], c.name, ids[i][1], c.R, c.t, xys,
@@ -117,7 +117,7 @@ def main(nvm: Path, intrinsics: Path | None = None, database: Path | None = None
     model = nvm_io.read_nvm(nvm, skip_points=skip_points)
     cams, fit_error = _cameras(model, intrinsics, image_dir, nvm)
     ids = _ids(model, None if database is None else Path(database))
-    images, dropped = _images(model, cams, ids, skip_points)
+    images, dropped = _images(model, cams, ids)
     cameras = {cid: cam for (_, cid), cam in zip(ids, cams)}
     if len(cameras) < len(cams):  # shared camera ids (a database): one size per id
         for (_, cid), cam in zip(ids, cams):

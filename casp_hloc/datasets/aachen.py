@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from .common import colmap_binary_counts
+from .common import MODEL_FILES, colmap_binary_counts, missing_model_files
 from .nvm import read_counts
 
 logger = logging.getLogger("casp_hloc")
@@ -50,7 +50,6 @@ VERSIONS = ("1.1", "1.0")
 QUERY_LISTS = {"day": "queries/day_time_queries_with_intrinsics.txt",
                "night": "queries/night_time_queries_with_intrinsics.txt"}
 IMAGE_DIRS = ("images_upright", "images/images_upright")
-MODEL_FILES = ("cameras", "images", "points3D")
 
 
 def image_root(dataset: Path) -> Path:
@@ -110,9 +109,7 @@ def check_layout(dataset: Path, version: str = "1.1") -> dict:
     elif not model.is_dir():
         problems.append(f"missing reference model folder {model} (unzip aachen_v1_1.zip there)")
     else:
-        for f in MODEL_FILES:
-            if not ((model / f"{f}.bin").is_file() or (model / f"{f}.txt").is_file()):
-                problems.append(f"missing model file {model / (f + '.bin')} (or .txt)")
+        problems += missing_model_files(model)
     queries = {k: dataset / v for k, v in QUERY_LISTS.items()}
     for q in queries.values():
         if not q.is_file():

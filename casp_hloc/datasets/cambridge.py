@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import check_scenes, posed_test_names, require_images
+from .common import check_scenes, missing_model_files, posed_test_names, require_images
 
 logger = logging.getLogger("casp_hloc")
 
@@ -50,7 +50,6 @@ QUERY_LIST = "list_query.txt"
 DB_LIST = "list_db.txt"
 POSENET_LISTS = {"train": "dataset_train.txt", "test": "dataset_test.txt"}
 POSENET_HEADER = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", "")
-MODEL_FILES = ("cameras", "images", "points3D")
 
 
 # ----------------------------------------------------------------------------- PoseNet files
@@ -139,8 +138,7 @@ def available_scenes(dataset: Path) -> list[str]:
 def _model_problems(model: Path, what: str) -> list[str]:
     if not model.is_dir():
         return [f"missing {what} model folder {model}"]
-    return [f"missing model file {model / (f + '.txt')} (or .bin)" for f in MODEL_FILES
-            if not ((model / f"{f}.txt").is_file() or (model / f"{f}.bin").is_file())]
+    return missing_model_files(model, first=".txt")
 
 
 def check_scene(dataset: Path, scene: str) -> dict:

@@ -449,6 +449,17 @@ def generator_parser(prog: str, description: str, variants: Sequence[str]):
 
 
 # ----------------------------------------------------------------------------- scene datasets
+MODEL_FILES = ("cameras", "images", "points3D")  # a COLMAP model's legacy three files
+
+
+def missing_model_files(model: Path, first: str = ".bin") -> list[str]:
+    """One problem line per file of :data:`MODEL_FILES` that ``model`` holds in neither the
+    binary nor the text format (named with the ``first`` extension, the dataset's own)."""
+    other = ".txt" if first == ".bin" else ".bin"
+    return [f"missing model file {Path(model) / (f + first)} (or {other})" for f in MODEL_FILES
+            if not ((Path(model) / f"{f}.bin").is_file() or (Path(model) / f"{f}.txt").is_file())]
+
+
 def require_images(image_dir: Path, names: Sequence[str], what: str) -> None:
     """Raise FileNotFoundError naming up to five of ``names`` missing in ``image_dir``."""
     missing = [n for n in names if not (Path(image_dir) / n).is_file()]

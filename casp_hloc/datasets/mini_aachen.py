@@ -99,13 +99,15 @@ def _write_nvm(out: Path, db, tracks, colors, variant: Variant) -> int:
            for k, pid in enumerate(ids)] if variant.model_points else []
     used = sorted({o[0] for o in obs})
     index = {pid: j for j, pid in enumerate(used)}
-    centre = [np.array([v.width, v.height]) / 2.0 for v in db]  # COLMAP convention
+    centre = np.array([[v.width, v.height] for v in db], np.float64) / 2.0  # COLMAP convention
     cameras = [NVMCamera(v.name, float(v.K[0, 0]), v.R, -v.R.T @ v.t, 0.0) for v in db]
-    xy = np.array([hloc_to_colmap(o[3][None])[0] - centre[o[1]] for o in obs]).reshape(-1, 2)
+    images = np.array([o[1] for o in obs], np.int64)
+    xy = (hloc_to_colmap(np.array([o[3] for o in obs], np.float64).reshape(-1, 2))
+          - centre[images].reshape(-1, 2))
     model = NVMModel(cameras, tracks.points3D[used].reshape(-1, 3),
                      np.array([colors[pid] for pid in used], np.uint8).reshape(-1, 3),
                      np.array([index[o[0]] for o in obs], np.int64),
-                     np.array([o[1] for o in obs], np.int64), np.array([o[2] for o in obs], np.int64), xy)
+                     images, np.array([o[2] for o in obs], np.int64), xy)
     write_nvm(out / NVM_MODEL, model)
     if variant.intrinsics_file:
         write_lines(out / NVM_INTRINSICS, [_camera_line(v) for v in db])

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import check_scenes, posed_test_names, require_images
+from .common import check_scenes, missing_model_files, posed_test_names, require_images
 
 logger = logging.getLogger("casp_hloc")
 
@@ -41,7 +41,6 @@ SFM_DIR = "7scenes_sfm_triangulated"
 RETRIEVAL_DIR = "7scenes_densevlad_retrieval_top_10"
 TEST_LIST = "list_test.txt"
 SPLITS = {"train": "TrainSplit.txt", "test": "TestSplit.txt"}
-MODEL_FILES = ("cameras", "images", "points3D")
 DEPTH_INVALID = 65535
 ROTATION_TOL = 1e-3  # max |R^T R - I| of a pose file's rotation block
 
@@ -171,9 +170,7 @@ def check_scene(dataset: Path, scene: str) -> dict:
         problems.append(f"missing SfM model folder {p['model']} (unzip {SFM_DIR}.zip into "
                         f"{Path(dataset)})")
     else:
-        problems += [f"missing model file {p['model'] / (f + '.bin')} (or .txt)"
-                     for f in MODEL_FILES if not ((p["model"] / f"{f}.bin").is_file()
-                                                  or (p["model"] / f"{f}.txt").is_file())]
+        problems += missing_model_files(p["model"])
         if not p["test_list"].is_file():
             problems.append(f"missing test image list {p['test_list']}")
     splits = {}

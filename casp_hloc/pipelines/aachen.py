@@ -231,6 +231,7 @@ def main(outputs: Path = DEFAULT_OUTPUTS, dataset: Path | None = None, num_covis
         layout, queries, loc_pairs = _check_inputs(dataset, query_pairs, outputs, version)
     record = {"conf": conf, "preset": name, "dataset": str(dataset),
               "query_pairs": str(query_pairs), "weights": weights}
+    # v1.1 records keep their earlier keys, so runs made before v1.0 existed still resume
     check_run_record(paths["record"], record if version == "1.1" else {**record, "version": version},
                      overwrite)
     logger.info("Aachen v%s pipeline (conf %s) on %s -> %s", version, name, dataset, outputs)
