@@ -83,6 +83,13 @@ def test_resume_is_exact_and_budget_and_export(photos, tmp_path):
     # a zero time budget stops before the first step and still saves
     out = main(conf, photos, tmp_path / "c", max_steps=3, time_budget=0.0)
     assert torch.load(out, map_location="cpu", weights_only=False)["step"] == 0
+    # the CPU budget counts the whole run across resumes: the resumed run "b" already spent more
+    # than a millisecond, so a budget of one stops it before any new step; the count only grows
+    spent = ck["cpu_seconds"]
+    assert spent > 0.001
+    out = main(conf, photos, tmp_path / "b", max_steps=6, resume=True, cpu_budget=0.001)
+    again = torch.load(out, map_location="cpu", weights_only=False)
+    assert again["step"] == 3 and again["cpu_seconds"] >= spent
     # fp16 export: small and loadable into the model
     w = export(straight, tmp_path / "w.pth")
     assert w.stat().st_size < 30 * 2**20

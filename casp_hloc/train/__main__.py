@@ -16,6 +16,8 @@ def cli(argv=None) -> None:
     p.add_argument("--run_dir", type=Path, help="output folder (last.pt, latest_fp16.pth, log.jsonl, conf.json)")
     p.add_argument("--scene_info_dir", type=Path, default=None, help="MegaDepth scene-info .npz folder")
     p.add_argument("--time_budget", type=float, default=None, help="seconds; stop cleanly and save")
+    p.add_argument("--cpu_budget", type=float, default=None,
+                   help="CPU seconds of the whole run (across resumes); stop cleanly and save")
     p.add_argument("--max_steps", type=int, default=None)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--overwrite", action="store_true")
@@ -42,7 +44,8 @@ def cli(argv=None) -> None:
     out = main(conf, args.data_dir, args.run_dir, scene_info_dir=args.scene_info_dir,
                time_budget=args.time_budget, max_steps=args.max_steps, resume=args.resume,
                overwrite=args.overwrite, device=args.device, num_threads=args.num_threads,
-               export_path=args.export_path, init_weights=args.init_weights, lr_on_extend=args.lr_on_extend)
+               export_path=args.export_path, init_weights=args.init_weights, lr_on_extend=args.lr_on_extend,
+               cpu_budget=args.cpu_budget)
     print(out)
 
 

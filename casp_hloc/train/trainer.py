@@ -243,9 +243,10 @@ def _set_seeds(seed: int) -> None:
 
 
 def resume_state(ckpt_path: Path, conf: dict, model: torch.nn.Module, heads, opt, overwrite: bool,
-                 lr_on_extend: str) -> tuple[int, dict | None]:
+                 lr_on_extend: str) -> tuple[int, dict | None, float]:
     """Restore model, distillation heads, optimizer and RNG states from ``ckpt_path`` (refusing
-    another conf unless ``overwrite``); returns ``(step, lr segment)`` (see :func:`lr_at`)."""
+    another conf unless ``overwrite``); returns ``(step, lr segment, CPU seconds so far)``
+    (see :func:`lr_at`; checkpoints older than the CPU count say 0)."""
     ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
     try:  # keys added to the defaults since the checkpoint was written take their defaults
         old = merge(default_conf, ckpt["conf"])
@@ -273,8 +274,9 @@ def resume_state(ckpt_path: Path, conf: dict, model: torch.nn.Module, heads, opt
     torch.set_rng_state(ckpt["rng"]["torch"])
     np.random.set_state(ckpt["rng"]["numpy"])
     random.setstate(ckpt["rng"]["python"])
-    logger.info("Resumed %s at step %d", ckpt_path, step)
-    return step, segment
+    cpu_seconds = float(ckpt.get("cpu_seconds", 0.0))
+    logger.info("Resumed %s at step %d (%.2f CPU-hours so far)", ckpt_path, step, cpu_seconds / 3600)
+    return step, segment, cpu_seconds
 
 
 def amp_setup(conf: dict, dev: torch.device):
@@ -345,6 +347,8 @@ class TrainRun:
         self.opt = torch.optim.AdamW(self.params, lr=conf["lr"], weight_decay=conf["weight_decay"])
         self.step = 0
         self.segment = None  # lr schedule segment of an extended run (see lr_at)
+        self.cpu_before = 0.0  # CPU seconds of the earlier calls of a resumed run
+        self.cpu_t0 = time.process_time()
         self.amp_dtype = self.scaler = None
 
     def start(self, resume: bool, overwrite: bool, init_weights, lr_on_extend: str) -> None:
@@ -358,16 +362,23 @@ class TrainRun:
         if resume and not ckpt_path.exists():
             logger.warning("resume=True but %s does not exist: starting from scratch", ckpt_path)
         if ckpt_path.exists() and resume:
-            self.step, self.segment = resume_state(ckpt_path, conf, self.model, self.heads, self.opt,
-                                                   overwrite, lr_on_extend)
+            self.step, self.segment, self.cpu_before = resume_state(
+                ckpt_path, conf, self.model, self.heads, self.opt, overwrite, lr_on_extend)
         io.write_json(self.run_dir / "conf.json",
                       {**conf, "init_weights": None if init_weights is None else str(init_weights)},
                       indent=2, default=str)
+
+    def cpu_seconds(self) -> float:
+        """CPU time of the whole run, across resumes: this process's user + system time (all its
+        threads) since it built the run, plus the earlier calls'. Data worker processes
+        (``num_workers`` > 0) are not counted."""
+        return self.cpu_before + time.process_time() - self.cpu_t0
 
     def save(self) -> None:
         """The resumable checkpoint and the fp16 weights of the current step (each atomic)."""
         save_atomic({"model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                       "step": self.step, "conf": self.conf, "lr_segment": self.segment,
+                      "cpu_seconds": self.cpu_seconds(),
                       **({} if self.heads is None else {"distill_heads": self.heads.state_dict()}),
                       "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
                               "python": random.getstate()}}, self.ckpt_path)
@@ -427,8 +438,10 @@ def sigterm_flag() -> Iterator[dict]:
             signal.signal(signal.SIGTERM, old_handler)
 
 
-def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | None) -> bool:
-    """Train until ``max_steps`` (returns True), SIGTERM or the time budget (False),
+def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | None,
+               cpu_budget: float | None = None) -> bool:
+    """Train until ``max_steps`` (returns True), SIGTERM, the time budget or the run's CPU budget
+    (False),
     appending the averaged loss terms to ``log.jsonl`` every ``log_every`` steps (appended and
     flushed, not made durable: a log line lost in a crash only thins the log) and saving every
     ``checkpoint_every_s`` / ``checkpoint_every_steps``; Ctrl-C saves before it propagates."""
@@ -448,6 +461,9 @@ def train_loop(run: TrainRun, dataset, start_time: float, time_budget: float | N
                     return False
                 if time_budget is not None and time.time() - start_time > time_budget:
                     logger.info("Time budget of %.0f s reached at step %d", time_budget, run.step)
+                    return False
+                if cpu_budget is not None and run.cpu_seconds() >= cpu_budget:
+                    logger.info("CPU budget of %.2f CPU-hours reached at step %d", cpu_budget / 3600, run.step)
                     return False
                 t0 = time.time()
                 lr, logs = run.train_step(*next(batches))
@@ -484,10 +500,12 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
          time_budget: float | None = None, max_steps: int | None = None, resume: bool = False,
          overwrite: bool = False, device: str | None = None, num_threads: int | None = None,
          export_path: Path | None = None, init_weights: str | Path | None = None,
-         lr_on_extend: str = "continue") -> Path:
+         lr_on_extend: str = "continue", cpu_budget: float | None = None) -> Path:
     """Train (or resume) a CasP model; returns the path of the last checkpoint (``run_dir/last.pt``).
 
-    ``time_budget`` (seconds of this call) stops cleanly at the deadline and saves; ``max_steps``
+    ``time_budget`` (seconds of this call) stops cleanly at the deadline and saves; ``cpu_budget``
+    (CPU seconds of the whole run, across resumes: :meth:`TrainRun.cpu_seconds`) does the same at
+    that much compute, the equal budget of training arms run beside other work; ``max_steps``
     overrides the conf's step count; ``export_path`` writes the fp16 state_dict at the end;
     ``init_weights`` (a weights file or a name of the weights table) starts a new run from those
     weights with a fresh optimizer and schedule (fine-tuning; ignored when resuming).
@@ -503,7 +521,7 @@ def main(conf: dict, data_dir: Path, run_dir: Path, scene_info_dir: Path | None 
     logger.info("Training %s on %s (%d samples), %s, batch %d, steps %d -> %d", conf["model"], conf["dataset"],
                 len(dataset), run.dev, conf["batch_size"], run.step, conf["max_steps"])
     run.prepare()
-    finished = train_loop(run, dataset, start_time, time_budget)
+    finished = train_loop(run, dataset, start_time, time_budget, cpu_budget)
     run.save()
     if export_path is not None:
         export(run.ckpt_path, Path(export_path))
