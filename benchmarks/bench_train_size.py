@@ -22,6 +22,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import shutil
 import time
 from pathlib import Path
 
@@ -116,17 +118,26 @@ def scenes(outputs: Path, sacre_pairs: int, strecha_step: int = 1) -> list[dict]
 
 
 def sacre_coeur_sift_model(images: Path, out: Path) -> Path:
-    """The largest model of COLMAP's SIFT pipeline on the photos (made once, then reused)."""
+    """The largest model of COLMAP's SIFT pipeline on the photos, made once into ``out`` and then
+    reused. It is built in a folder of its own and renamed into place, so runs started side by side
+    never share a half-written database (each builds its own; the first rename wins)."""
     done = out / "largest.txt"
-    if done.exists():
-        return Path(done.read_text().strip())
-    from colmap_sift import sift_reconstruct
+    if not done.exists():
+        from colmap_sift import sift_reconstruct
 
-    res = sift_reconstruct(images, out, num_threads=1)
-    model_dir, stats = max(res["models"], key=lambda m: m[1]["num_reg_images"])
-    logger.info("SIFT reference of sacre_coeur: %s", stats)
-    done.write_text(str(model_dir))
-    return Path(model_dir)
+        tmp = out.parent / f".{out.name}.{os.getpid()}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        res = sift_reconstruct(images, tmp, num_threads=1)
+        model_dir, stats = max(res["models"], key=lambda m: m[1]["num_reg_images"])
+        logger.info("SIFT reference of sacre_coeur: %s", stats)
+        (tmp / "largest.txt").write_text(str(Path(model_dir).relative_to(tmp)))
+        if out.exists() and not done.exists():
+            shutil.rmtree(out)  # an interrupted build of the old layout
+        try:
+            tmp.rename(out)
+        except OSError:  # another run renamed its reference first: use that one
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out / done.read_text().strip()  # an absolute path (older runs) stays as it is
 
 
 # ---------------------------------------------------------------------------- sweep

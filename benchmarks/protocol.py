@@ -46,10 +46,11 @@ def run_matchers(weights: str | None, out: Path, resize_max: int) -> dict:
     return parts
 
 
-def run_sfm(weights: str | None, out: Path) -> list[dict]:
+def run_sfm(weights: str | None, out: Path, num_threads: int = 2) -> list[dict]:
     import bench_sfm
 
-    argv = ["--outputs", str(out / "sfm"), "--datasets", *SFM_DATASETS, "--methods", "sift", "casp"]
+    argv = ["--outputs", str(out / "sfm"), "--datasets", *SFM_DATASETS, "--methods", "sift", "casp",
+            "--num_threads", str(num_threads)]
     if weights:
         argv += ["--weights", str(weights)]
     return bench_sfm.main(argv)
@@ -112,16 +113,21 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(weights: str | None, label: str, outputs: Path, quick: bool = False, resize_max: int = 640) -> Path:
+def main(weights: str | None, label: str, outputs: Path, quick: bool = False, resize_max: int = 640,
+         num_threads: int = 2) -> Path:
+    """Run the protocol; ``num_threads`` bounds torch and COLMAP (1 for arms run side by side)."""
     if not SHARED.exists():
         raise SystemExit(f"{SHARED} is not available: the protocol needs the reference data")
+    import torch
+
+    torch.set_num_threads(num_threads)
     out = Path(outputs) / label
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     result = {"label": label, "weights": weights, "quick": quick, "resize_max": resize_max,
-              "parts": run_matchers(weights, out, resize_max)}
+              "num_threads": num_threads, "parts": run_matchers(weights, out, resize_max)}
     if not quick:
-        result["sfm"] = run_sfm(weights, out)
+        result["sfm"] = run_sfm(weights, out, num_threads)
     result["checks"] = checks(result)
     result["time_s"] = round(time.perf_counter() - t0, 1)
     path = out / "protocol.json"
@@ -137,6 +143,7 @@ def cli(argv=None) -> None:
     p.add_argument("--outputs", type=Path, default=ROOT / "outputs" / "protocol")
     p.add_argument("--quick", action="store_true", help="matcher parts only (no SfM)")
     p.add_argument("--resize_max", type=int, default=640)
+    p.add_argument("--num_threads", type=int, default=2, help="torch and COLMAP threads")
     p.add_argument("--compare", nargs="+", type=Path, default=None, metavar="JSON",
                    help="print earlier protocol.json results side by side (runs nothing)")
     args = p.parse_args(argv)
@@ -144,7 +151,7 @@ def cli(argv=None) -> None:
     if args.compare:
         print(table([json.loads(Path(f).read_text()) for f in args.compare]))
         return
-    main(args.weights, args.label, args.outputs, args.quick, args.resize_max)
+    main(args.weights, args.label, args.outputs, args.quick, args.resize_max, args.num_threads)
 
 
 if __name__ == "__main__":

@@ -129,3 +129,24 @@ def test_learning_curve_fit_plot_and_estimate(tmp_path):
                 "--out", str(tmp_path / "d.svg")])
     assert out.returncode == 0, out.stderr
     assert "compute to reach SIFT's AUC@10: 692 core-hours" in out.stdout  # 10^2.84 steps x 1 h
+
+
+def test_train_size_sift_reference_is_built_aside_and_renamed_into_place(tmp_path):
+    """The SIFT reference of bench_train_size: an interrupted build of the old layout is
+    replaced, the finished one lands in one rename (no build folder left) and is reused."""
+    import bench_train_size as bts
+
+    from casp_hloc.synthetic import make_scene, orbit_views, write_images
+
+    views = orbit_views(5, width=320, height_px=240, arc_deg=40, seed=4, jitter=0.1)
+    write_images(make_scene(seed=4), views, tmp_path / "images", supersample=1)
+    out = tmp_path / "ref"
+    out.mkdir()
+    (out / "database.db").write_text("half-written")  # a run stopped in the middle
+    model = bts.sacre_coeur_sift_model(tmp_path / "images", out)
+    assert model.is_dir() and out in model.parents and (model / "points3D.bin").exists()
+    assert not (out / "largest.txt").read_text().startswith("/")  # relative: the folder moved
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "ref"]
+    stamp = (model / "points3D.bin").stat().st_mtime_ns
+    assert bts.sacre_coeur_sift_model(tmp_path / "images", out) == model
+    assert (model / "points3D.bin").stat().st_mtime_ns == stamp

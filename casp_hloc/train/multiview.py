@@ -3,10 +3,9 @@
 A SIFT reconstruction of a photo set gives, for every two images that share 3D points, point
 correspondences (the two observations of each shared point)::
 
-    python -m casp_hloc.pairs_from_exhaustive --image_dir IMAGES --output SET/pairs.txt
-    python -m casp_hloc.match_sift --image_dir IMAGES --pairs SET/pairs.txt \\
-        --features SET/feats-sift.h5 --matches SET/matches-sift.h5
-    # then casp_hloc.reconstruction.main(SET/sfm, IMAGES, SET/pairs.txt, feats, matches)
+    python -m casp_hloc.train.multiview_sfm --image_dir IMAGES --outputs SET
+    # exhaustive pairs, casp_hloc.match_sift, casp_hloc.reconstruction -> SET/sfm;
+    # it prints the [SET/sfm, IMAGES] entry of multiview.sets
 
 :class:`TrackPairs` turns them into training pairs of the trainer's size: each image resized by
 its own random scale (a long side drawn from ``long_side``), a crop around a random
