@@ -77,6 +77,13 @@ def model_poses(model_dir: Path) -> dict:
     return {im.name: (im.R, im.t) for im in model.images.values() if im.registered}
 
 
+def multi_view_points(model_dir: Path) -> dict:
+    """Points seen in >= 3 images: comparable across mapper attempts, which differ in whether
+    two-view tracks are kept (``triangulation.ignore_two_view_tracks``)."""
+    model = colmap.read_model(model_dir, with_points2D=False)
+    return {"num_points3D_track3": int((model.track_lengths >= 3).sum())}
+
+
 def accuracy(model_dir: Path, gt: dict | None) -> dict:
     if gt is None:
         return {}
@@ -101,7 +108,7 @@ def run_sift(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -
     if not res["models"]:
         return {**row, "num_reg_images": 0, "status": "no model"}
     best, stats = res["models"][0]
-    return {**row, **stats, **accuracy(best, gt), "status": "ok"}
+    return {**row, **stats, **multi_view_points(best), **accuracy(best, gt), "status": "ok"}
 
 
 CASP_VARIANTS = {  # method -> match_pairs conf overrides
@@ -133,7 +140,7 @@ def run_casp(images: Path, out: Path, gt: dict | None, args, cam: dict | None,
     keys = ("num_images", "num_reg_images", "num_cameras", "num_points3D", "num_observations",
             "mean_track_length", "mean_reprojection_error", "num_models")
     return {"time_s": total, **{f"time_{k}_s": v for k, v in s["timings"].items()},
-            **{k: s[k] for k in keys}, **accuracy(sfm, gt), "status": "ok"}
+            **{k: s[k] for k in keys}, **multi_view_points(sfm), **accuracy(sfm, gt), "status": "ok"}
 
 
 def sift_h5(images: Path, out: Path, names: list[str], pairs: list[tuple[str, str]],
@@ -207,7 +214,7 @@ def run_sift_h5(images: Path, out: Path, gt: dict | None, args, cam: dict | None
             "mean_track_length", "mean_reprojection_error", "num_models")
     return {"time_s": total, "time_features_matching_s": t_feat,
             **{f"time_{k}_s": v for k, v in s["timings"].items()},
-            **{k: s[k] for k in keys}, **accuracy(sfm, gt), "status": "ok"}
+            **{k: s[k] for k in keys}, **multi_view_points(sfm), **accuracy(sfm, gt), "status": "ok"}
 
 
 def weights_available(spec) -> str | None:
@@ -227,7 +234,7 @@ def fmt(v, spec):
 
 
 def print_table(rows: list[dict]) -> None:
-    head = ("dataset", "method", "time s", "reg/total", "points", "track", "reproj px",
+    head = ("dataset", "method", "time s", "reg/total", "points (>= 3 views)", "track", "reproj px",
             "centre err m (med/max)", "rot err deg (med/max)")
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
@@ -239,7 +246,8 @@ def print_table(rows: list[dict]) -> None:
                if "median_rotation_error_deg" in r else "-")
         print(f"| {r['dataset']} | {r['method']} | {fmt(r.get('time_s'), '.1f')} | "
               f"{r.get('num_reg_images', 0)}/{r.get('num_images_dataset', '?')} | "
-              f"{r.get('num_points3D', '-')} | {fmt(r.get('mean_track_length'), '.2f')} | "
+              f"{r.get('num_points3D', '-')} ({r.get('num_points3D_track3', '-')}) | "
+              f"{fmt(r.get('mean_track_length'), '.2f')} | "
               f"{fmt(r.get('mean_reprojection_error'), '.3f')} | {centre} | {rot} |")
 
 

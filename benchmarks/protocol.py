@@ -75,7 +75,8 @@ def checks(result: dict) -> list[dict]:
     sc = rows.get(("sacre_coeur", "casp"))
     if sc is not None:
         add("sacre_coeur registers >= 9 with >= 1000 points",
-            f"{sc.get('num_reg_images', 0)} images, {sc.get('num_points3D', 0)} points",
+            f"{sc.get('num_reg_images', 0)} images, {sc.get('num_points3D', 0)} points "
+            f"({sc.get('num_points3D_track3', '?')} seen in >= 3 images)",
             sc.get("num_reg_images", 0) >= 9 and (sc.get("num_points3D") or 0) >= 1000)
     for ds in ("fountain-P11", "Herz-Jesus-P8"):
         c, s = rows.get((ds, "casp")), rows.get((ds, "sift"))
