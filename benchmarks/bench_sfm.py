@@ -72,24 +72,18 @@ def gt_camera(gt_dir: Path) -> dict:
     return cams[0]
 
 
-def model_poses(model_dir: Path) -> dict:
+def model_rows(model_dir: Path, gt: dict | None) -> dict:
+    """What a row takes from the model itself (read once): the points seen in >= 3 images
+    (comparable across mapper attempts, which differ in whether two-view tracks are kept:
+    ``triangulation.ignore_two_view_tracks``) and, with ground truth, the pose accuracy."""
     model = colmap.read_model(model_dir, with_points2D=False)
-    return {im.name: (im.R, im.t) for im in model.images.values() if im.registered}
-
-
-def multi_view_points(model_dir: Path) -> dict:
-    """Points seen in >= 3 images: comparable across mapper attempts, which differ in whether
-    two-view tracks are kept (``triangulation.ignore_two_view_tracks``)."""
-    model = colmap.read_model(model_dir, with_points2D=False)
-    return {"num_points3D_track3": int((model.track_lengths >= 3).sum())}
-
-
-def accuracy(model_dir: Path, gt: dict | None) -> dict:
-    if gt is None:
-        return {}
-    acc = evaluate.sfm_accuracy(model_poses(model_dir), gt)
-    acc.pop("per_image", None)
-    return acc
+    row = {"num_points3D_track3": int((model.track_lengths >= 3).sum())}
+    if gt is not None:
+        poses = {im.name: (im.R, im.t) for im in model.images.values() if im.registered}
+        acc = evaluate.sfm_accuracy(poses, gt)
+        acc.pop("per_image", None)
+        row.update(acc)
+    return row
 
 
 def run_sift(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -> dict:
@@ -108,7 +102,7 @@ def run_sift(images: Path, out: Path, gt: dict | None, args, cam: dict | None) -
     if not res["models"]:
         return {**row, "num_reg_images": 0, "status": "no model"}
     best, stats = res["models"][0]
-    return {**row, **stats, **multi_view_points(best), **accuracy(best, gt), "status": "ok"}
+    return {**row, **stats, **model_rows(best, gt), "status": "ok"}
 
 
 CASP_VARIANTS = {  # method -> match_pairs conf overrides
@@ -140,7 +134,7 @@ def run_casp(images: Path, out: Path, gt: dict | None, args, cam: dict | None,
     keys = ("num_images", "num_reg_images", "num_cameras", "num_points3D", "num_observations",
             "mean_track_length", "mean_reprojection_error", "num_models")
     return {"time_s": total, **{f"time_{k}_s": v for k, v in s["timings"].items()},
-            **{k: s[k] for k in keys}, **multi_view_points(sfm), **accuracy(sfm, gt), "status": "ok"}
+            **{k: s[k] for k in keys}, **model_rows(sfm, gt), "status": "ok"}
 
 
 def sift_h5(images: Path, out: Path, names: list[str], pairs: list[tuple[str, str]],
@@ -214,7 +208,7 @@ def run_sift_h5(images: Path, out: Path, gt: dict | None, args, cam: dict | None
             "mean_track_length", "mean_reprojection_error", "num_models")
     return {"time_s": total, "time_features_matching_s": t_feat,
             **{f"time_{k}_s": v for k, v in s["timings"].items()},
-            **{k: s[k] for k in keys}, **multi_view_points(sfm), **accuracy(sfm, gt), "status": "ok"}
+            **{k: s[k] for k in keys}, **model_rows(sfm, gt), "status": "ok"}
 
 
 def weights_available(spec) -> str | None:

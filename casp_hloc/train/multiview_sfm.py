@@ -1,8 +1,7 @@
 """A multi-view training set from a folder of overlapping photos: a COLMAP SIFT model whose tracks
 are the sparse ground truth of :class:`casp_hloc.train.multiview.TrackPairs`.
 
-    python -m casp_hloc.train.multiview_sfm --image_dir ../shared/data/multiview_lund_street/images \\
-        --outputs ~/.cache/casp_train/mv/lund_street
+    python -m casp_hloc.train.multiview_sfm --image_dir PHOTOS --outputs SETS/street
 
 writes ``OUTPUTS/pairs.txt`` (exhaustive), ``feats-sift.h5`` / ``matches-sift.h5``
 (:mod:`casp_hloc.match_sift`) and ``OUTPUTS/sfm`` (:mod:`casp_hloc.reconstruction`, the largest
@@ -18,14 +17,14 @@ import logging
 from pathlib import Path
 
 from .. import match_sift, pairs_from_exhaustive, reconstruction
-from ..datasets.common import MODEL_FILES
+from ..datasets.common import missing_model_files
 from ..utils.cli import add_image_dir, parse_args, run as run_cli_main
 from ..utils.image import list_images
 
 logger = logging.getLogger("casp_hloc")
 
 confs = {
-    # COLMAP-style SIFT (casp_hloc.match_sift's preset) and the reconstruct preset's mapper
+    # match_sift: overrides of casp_hloc.match_sift's preset; the mapper is reconstruct's preset
     "sift": {"match_sift": {}, "min_images": 2, "max_images": 200},
 }
 
@@ -44,7 +43,7 @@ def main(image_dir: Path, outputs: Path, conf: dict | None = None, overwrite: bo
     conf = merge(confs["sift"], conf or {})
     image_dir, outputs = Path(image_dir), Path(outputs)
     sfm = outputs / "sfm"
-    if not overwrite and all((sfm / f"{f}.bin").exists() for f in MODEL_FILES):
+    if not overwrite and not missing_model_files(sfm):
         logger.info("Multi-view set %s: reusing the model in %s (--overwrite rebuilds it)", image_dir, sfm)
         return sfm
     if not image_dir.is_dir():
